@@ -1,0 +1,46 @@
+# ddsim embedded default configuration. Validated against config/schema.yaml.
+# SI units throughout (m, N, s, kg).
+seed: 2012
+models: [spring, soft_constraints, stvk]
+
+# The cloth experiments of Miguel et al. 2012 (notes sec. 3.5): five with
+# near-isolated strain for fitting, two corner pulls for validation.
+cloth_experiments:
+  stretch_warp:  {type: stretch, direction: warp, role: fit}
+  stretch_weft:  {type: stretch, direction: weft, role: fit}
+  shear:         {type: shear, role: fit}
+  bend_warp:     {type: bend, direction: warp, role: fit}
+  bend_weft:     {type: bend, direction: weft, role: fit}
+  corner_pull_1: {type: corner_pull, variant: 1, role: validation}
+  corner_pull_2: {type: corner_pull, variant: 2, role: validation}
+
+fit:
+  divisions: 12          # fitting grid: (divisions+1)^2 vertices over the sample
+  max_knots: 3           # control points per stiffness curve (insertion stops there)
+  optimizer: ipopt       # CasADi nlpsol plugin
+  max_iter: 40
+  frames_per_experiment: 0   # 0 = all frames; >0 subsamples evenly (speed)
+  posterior:
+    walkers: 32
+    steps: 1200
+    burn: 400
+
+specimens:
+  gray-interlock:
+    kind: cloth
+    world:
+      truth: gray-interlock   # a shipped Wang et al. 2011 table, or a path to any table .json
+      divisions: 24
+      seed: 11
+      noise: {position_m: 3.0e-4, force_rel: 0.01, force_offset_N: 0.005}
+      protocol: {max_force_N: 1.5, cycles: 3, frames_per_ramp: 6}
+      effects: []
+  synthetic-stvk:
+    kind: cloth
+    world:
+      truth: {synthetic: stvk_nonlinear}
+      divisions: 24
+      seed: 12
+      noise: {position_m: 3.0e-4, force_rel: 0.01, force_offset_N: 0.005}
+      protocol: {max_force_N: 1.5, cycles: 3, frames_per_ramp: 6}
+      effects: []

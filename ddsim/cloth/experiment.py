@@ -1,0 +1,142 @@
+"""From a measurement bundle to what the fitter simulates: a scene on the fitting mesh,
+per-frame boundary conditions, and the observations to compare against."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ddsim.cloth.mesh import ClothMesh, grid_mesh, interpolation_matrix, locate
+from ddsim.cloth.statics import ClipBC, FrameBC, Scene, SupportPlane
+
+
+@dataclass
+class Experiment:
+    name: str
+    type: str
+    role: str
+    direction: str | None
+    scene: Scene
+    frames: list                       # FrameBC per frame
+    S: object                          # sparse (P, V): fitting-mesh positions -> observed points
+    obs: np.ndarray                    # (T, P, d) observed (NaN where missing)
+    weight: np.ndarray                 # (T, P) confidence in [0, 1] (0 where missing)
+    proj: tuple | None                 # (origin (3,), axes (2, 3)) for 2D markers
+    time: np.ndarray
+    labels: list
+    cords: dict                        # clip index -> list of (tension (T,), direction (T, 3))
+    noise: dict
+    frame_ids: np.ndarray = field(default=None)
+
+    @property
+    def n_frames(self):
+        return len(self.frames)
+
+    def predict(self, x):
+        """Observed quantity predicted from fitting-mesh positions x (V, 3)."""
+        p = self.S @ x
+        if self.proj is not None:
+            o, A = self.proj
+            p = (p - o) @ A.T
+        return p
+
+    def residual(self, f, x):
+        """Position residual (P, d) of frame f; zero where unobserved."""
+        r = self.predict(x) - self.obs[f]
+        return np.where(self.weight[f][:, None] > 0, r, 0.0)
+
+
+def fitting_mesh(bundle, divisions: int) -> ClothMesh:
+    """A regular grid over the bounding box of the bundle's rest mesh; `divisions` on the longer side."""
+    lo, hi = bundle.rest_uv.min(0), bundle.rest_uv.max(0)
+    size = hi - lo
+    n = np.maximum(2, np.round(divisions * size / size.max()).astype(int))
+    m = grid_mesh(size[0], size[1], int(n[0]), int(n[1]))
+    m.uv = m.uv + lo
+    return m
+
+
+def _clip_vertices(mesh, bundle, clip, spacing):
+    """Fitting-mesh vertices inside the clamped region of a bundle clip."""
+    uv = bundle.rest_uv[clip.vertices]
+    tol = 0.5 * spacing + 1e-9
+    if clip.shape == "round":
+        c = uv.mean(0)
+        r = np.linalg.norm(uv - c, axis=1).max() + tol
+        inside = np.linalg.norm(mesh.uv - c, axis=1) <= r
+    else:
+        lo, hi = uv.min(0) - tol, uv.max(0) + tol
+        inside = np.all((mesh.uv >= lo) & (mesh.uv <= hi), axis=1)
+    ids = np.flatnonzero(inside)
+    if ids.size == 0:
+        ids = np.array([np.argmin(np.linalg.norm(mesh.uv - uv.mean(0), axis=1))])
+    return ids
+
+
+def build_experiment(bundle, model_factory, divisions: int, frame_step: int = 1) -> Experiment:
+    """Map a bundle onto a fitting mesh; model_factory(mesh, warp_angle) builds the cloth model."""
+    mesh = fitting_mesh(bundle, divisions)
+    spacing = float(np.min(mesh.uv.max(0) - mesh.uv.min(0)) / (max(mesh.shape) - 1))
+    bmesh = ClothMesh(bundle.rest_uv, bundle.triangles)
+    tri, w = locate(bmesh, mesh.uv)
+    rest_xyz = np.einsum("pk,pkd->pd", w, bundle.rest_xyz[bundle.triangles[tri]])
+    mass = bundle.specimen["areal_density_kg_m2"] * mesh.vertex_areas()
+
+    driven_names = {c.clip for c in bundle.cords}
+    clips, taken = [], np.zeros(mesh.n_vertices, bool)
+    for c in bundle.clips:
+        ids = _clip_vertices(mesh, bundle, c, spacing)
+        ids = ids[~taken[ids]]
+        taken[ids] = True
+        clips.append(ClipBC(ids, c.name in driven_names, float(c.mass_kg)))
+    supports = [SupportPlane(np.asarray(s.point, float), np.asarray(s.normal, float),
+                             None if s.edge_point is None else np.asarray(s.edge_point, float),
+                             None if s.edge_normal is None else np.asarray(s.edge_normal, float))
+                for s in bundle.supports]
+    model = model_factory(mesh, float(bundle.specimen.get("warp_angle_rad", 0.0)))
+    scene = Scene(model, rest_xyz, mass, clips, supports)
+
+    T = bundle.n_frames
+    fids = np.arange(0, T, max(1, frame_step))
+    if fids[-1] != T - 1:
+        fids = np.append(fids, T - 1)
+    names = [c.name for c in bundle.clips]
+    cords = {}
+    for cord in bundle.cords:
+        cords.setdefault(names.index(cord.clip), []).append((cord.tension_N[fids], cord.direction[fids]))
+    frames = []
+    for n, f in enumerate(fids):
+        forces = [sum(t[n] * d[n] for t, d in cords.get(k, [])) if k in cords else np.zeros(3)
+                  for k in range(len(clips))]
+        frames.append(FrameBC([c.poses[f] for c in bundle.clips], forces, np.asarray(bundle.gravity, float)))
+
+    if bundle.tracked is not None:
+        pts, obs = bundle.rest_uv, bundle.tracked.positions[fids]
+        wt = np.where(np.isfinite(obs).all(-1), bundle.tracked.confidence[fids], 0.0)
+        proj = None
+    else:
+        mk = bundle.markers
+        pts, obs = mk.rest_uv, mk.observed[fids]
+        wt = np.isfinite(obs).all(-1).astype(float)
+        proj = None if obs.shape[-1] == 3 else (np.asarray(mk.plane_origin), np.asarray(mk.plane_axes))
+    obs = np.where(wt[..., None] > 0, obs, np.nan)
+    S = interpolation_matrix(mesh, pts)
+    exp = bundle.experiment
+    labels = [bundle.frame_labels[f] for f in fids] if bundle.frame_labels else [""] * len(fids)
+    return Experiment(exp["name"], exp.get("type", ""), exp.get("role", "fit"), exp.get("direction"),
+                      scene, frames, S, obs, wt, proj, bundle.time_s[fids], labels, cords,
+                      dict(bundle.noise), fids)
+
+
+def initial_positions(exp: Experiment, f: int, previous=None, previous_bc=None):
+    """Starting guess for frame f: the previous frame's solution (or the rest placement) moved
+    rigidly with the first fixed clip, so that a clip pushed along (bending) carries the sample."""
+    sc = exp.scene
+    x = sc.rest_xyz.copy() if previous is None else previous.copy()
+    ref = previous_bc.poses if previous_bc is not None else [np.eye(4)] * len(sc.clips)
+    for k, clip in enumerate(sc.clips):
+        if not clip.driven:
+            M = np.asarray(exp.frames[f].poses[k]) @ np.linalg.inv(np.asarray(ref[k]))
+            x = x @ M[:3, :3].T + M[:3, 3]
+            break
+    return x

@@ -1,0 +1,96 @@
+"""Triangle meshes of rectangular cloth samples in material coordinates, and their topology."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class ClothMesh:
+    uv: np.ndarray          # (V, 2) material coordinates (m), u = warp
+    triangles: np.ndarray   # (F, 3) counter-clockwise in uv
+    shape: tuple | None = None   # (nu+1, nv+1) when built on a grid: vertex id = i * (nv+1) + j
+
+    @property
+    def n_vertices(self) -> int:
+        return len(self.uv)
+
+    def areas(self) -> np.ndarray:
+        a, b, c = (self.uv[self.triangles[:, k]] for k in range(3))
+        d1, d2 = b - a, c - a
+        return 0.5 * (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0])
+
+    def vertex_areas(self) -> np.ndarray:
+        """Lumped (one third of each incident triangle) rest area per vertex."""
+        out = np.zeros(self.n_vertices)
+        np.add.at(out, self.triangles.ravel(), np.repeat(self.areas() / 3.0, 3))
+        return out
+
+    def edges(self) -> np.ndarray:
+        e = np.sort(self.triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        return np.unique(e, axis=0)
+
+    def hinges(self) -> np.ndarray:
+        """Interior edges as (i, j, k, l): edge (i, j), opposite vertex k in one triangle, l in the other."""
+        t = self.triangles
+        half = np.concatenate([t[:, [0, 1, 2]], t[:, [1, 2, 0]], t[:, [2, 0, 1]]])
+        key = np.sort(half[:, :2], axis=1)
+        order = np.lexsort((key[:, 1], key[:, 0]))
+        key, half = key[order], half[order]
+        same = np.all(key[1:] == key[:-1], axis=1)
+        a, b = half[:-1][same], half[1:][same]
+        return np.column_stack([a[:, 0], a[:, 1], a[:, 2], b[:, 2]])
+
+    def boundary_vertices(self) -> np.ndarray:
+        e = np.sort(self.triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        u, cnt = np.unique(e, axis=0, return_counts=True)
+        return np.unique(u[cnt == 1])
+
+
+def grid_mesh(width: float, height: float, nu: int, nv: int, pattern: str = "alternating") -> ClothMesh:
+    """Regular (nu+1) x (nv+1) grid over [0, width] x [0, height]; `pattern` picks the diagonals.
+
+    "alternating" flips the diagonal in a checkerboard (less directional bias);
+    "uniform" uses one diagonal direction everywhere.
+    """
+    us, vs = np.linspace(0.0, width, nu + 1), np.linspace(0.0, height, nv + 1)
+    U, V = np.meshgrid(us, vs, indexing="ij")
+    uv = np.column_stack([U.ravel(), V.ravel()])
+    vid = lambda i, j: i * (nv + 1) + j  # noqa: E731
+    tris = []
+    for i in range(nu):
+        for j in range(nv):
+            a, b, c, d = vid(i, j), vid(i + 1, j), vid(i + 1, j + 1), vid(i, j + 1)
+            if pattern == "alternating" and (i + j) % 2:
+                tris += [(a, b, d), (b, c, d)]
+            else:
+                tris += [(a, b, c), (a, c, d)]
+    return ClothMesh(uv, np.asarray(tris, dtype=np.int64), (nu + 1, nv + 1))
+
+
+def locate(mesh: ClothMesh, points_uv: np.ndarray, chunk: int = 256):
+    """Triangle index and barycentric coordinates of each uv point (nearest triangle if outside)."""
+    a, b, c = (mesh.uv[mesh.triangles[:, k]] for k in range(3))
+    Tinv = np.linalg.inv(np.stack([b - a, c - a], axis=-1))      # (F, 2, 2)
+    tri = np.empty(len(points_uv), dtype=np.int64)
+    w = np.empty((len(points_uv), 3))
+    for s in range(0, len(points_uv), chunk):        # chunks bound the (P, F) work arrays
+        p = points_uv[s:s + chunk]
+        lam = np.einsum("fij,pfj->pfi", Tinv, p[:, None, :] - a[None])
+        bary = np.concatenate([1 - lam.sum(-1, keepdims=True), lam], axis=-1)
+        t = bary.min(-1).argmax(1)
+        tri[s:s + chunk] = t
+        w[s:s + chunk] = bary[np.arange(len(p)), t]
+    w = np.clip(w, 0, None)
+    w /= w.sum(1, keepdims=True)
+    return tri, w
+
+
+def interpolation_matrix(mesh: ClothMesh, points_uv: np.ndarray):
+    """Sparse (P, V) matrix S with S @ x = positions of the uv points on the deformed mesh."""
+    import scipy.sparse as sp
+    tri, w = locate(mesh, points_uv)
+    rows = np.repeat(np.arange(len(points_uv)), 3)
+    cols = mesh.triangles[tri].ravel()
+    return sp.csr_matrix((w.ravel(), (rows, cols)), shape=(len(points_uv), mesh.n_vertices))

@@ -1,0 +1,253 @@
+"""The three membrane-bending combinations of Miguel et al. 2012 (notes ch. 5):
+
+- "spring":           spring membrane (warp, weft, shear springs) + spring bending (skip springs)
+- "soft_constraints": Baraff & Witkin stretch/shear conditions + discrete shells bending
+- "stvk":             diagonalized St.VK (no Poisson coupling) + discrete shells bending
+
+Every model has the same five stiffness curves, each interpolated from control
+points (ddsim.cloth.curves), so the energy is E(x) = sum_curves sum_j c_j E_j(x).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from ddsim import geometry as geo
+from ddsim.cloth.curves import StiffnessCurve
+from ddsim.cloth.mesh import ClothMesh
+
+CURVES = ("stretch_warp", "stretch_weft", "shear", "bend_warp", "bend_weft")
+MODELS = ("spring", "soft_constraints", "stvk")
+MEMBRANE = CURVES[:3]
+BENDING = CURVES[3:]
+
+# What each model's curves are functions of (documented in the fit json).
+MEASURES = {
+    "spring": {"stretch_warp": "spring strain l/l0-1", "stretch_weft": "spring strain l/l0-1",
+               "shear": "diagonal spring strain l/l0-1", "bend_warp": "skip-spring strain l/l0-1",
+               "bend_weft": "skip-spring strain l/l0-1"},
+    "soft_constraints": {"stretch_warp": "stretch condition |F_u|-1", "stretch_weft": "stretch condition |F_v|-1",
+                         "shear": "shear condition F_u.F_v", "bend_warp": "dihedral angle (rad)",
+                         "bend_weft": "dihedral angle (rad)"},
+    "stvk": {"stretch_warp": "Green strain G_uu", "stretch_weft": "Green strain G_vv",
+             "shear": "engineering shear 2 G_uv", "bend_warp": "dihedral angle (rad)",
+             "bend_weft": "dihedral angle (rad)"},
+}
+UNITS = {"stretch_warp": "N/m", "stretch_weft": "N/m", "shear": "N/m", "bend_warp": "N m", "bend_weft": "N m"}
+UNITS_SPRING_BEND = "N/m"
+
+
+@dataclass
+class Term:
+    """One energy term: sum_e weight_e Psi_curve(measure_e - rest_e) over elements `elems`."""
+    curve: str
+    elems: np.ndarray                  # (n, k) vertex ids; terms sharing this array are assembled together
+    weight: np.ndarray                 # (n,)
+    measure: object                    # x -> (eps, grad (n, 3k), hess (n, 3k, 3k))
+    rest: np.ndarray | float = 0.0
+
+
+@dataclass
+class ClothModel:
+    name: str
+    mesh: ClothMesh
+    terms: list
+    curves: dict                       # curve -> StiffnessCurve
+    values: dict                       # curve -> (n_knots,) control-point values
+    warp_angle: float = 0.0
+    _pattern: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def n_dof(self) -> int:
+        return 3 * self.mesh.n_vertices
+
+    def _groups(self, x):
+        """Evaluate every term once: yields (term, eps, grad, hess) with the element measures cached."""
+        cache = {}
+        for t in self.terms:
+            key = id(t.measure)
+            if key not in cache:
+                cache[key] = t.measure(x)
+            eps, g, h = cache[key]
+            yield t, eps - t.rest, g, h
+
+    def _scatter(self, elems, H):
+        key = id(elems)
+        if key not in self._pattern:
+            dof = (3 * elems[:, :, None] + np.arange(3)).reshape(len(elems), -1)
+            m = dof.shape[1]
+            self._pattern[key] = (np.repeat(dof, m, axis=1).ravel(), np.tile(dof, (1, m)).ravel(), dof)
+        r, c, dof = self._pattern[key]
+        return r, c, dof
+
+    def energy(self, x, values=None, hessian=True):
+        """Internal energy, gradient (3V,) and sparse Hessian (3V, 3V) at positions x (V, 3)."""
+        values = self.values if values is None else values
+        E, grad = 0.0, np.zeros(self.n_dof)
+        acc = {}
+        for t, eps, g, h in self._groups(x):
+            psi, d1, d2 = self.curves[t.curve].basis(eps)
+            c = np.asarray(values[t.curve])
+            w = t.weight
+            E += float(w @ (psi @ c))
+            s1, s2 = w * (d1 @ c), w * (d2 @ c)
+            gl = s1[:, None] * g
+            key = id(t.elems)
+            if key not in acc:
+                acc[key] = [t.elems, np.zeros_like(g), np.zeros(h.shape) if hessian else None]
+            acc[key][1] += gl
+            if hessian:
+                acc[key][2] += s2[:, None, None] * np.einsum("ni,nj->nij", g, g) + s1[:, None, None] * h
+        rows, cols, data = [], [], []
+        for elems, gl, Hl in acc.values():
+            r, c, dof = self._scatter(elems, Hl)
+            np.add.at(grad, dof.ravel(), gl.ravel())
+            if hessian:
+                rows.append(r), cols.append(c), data.append(Hl.ravel())
+        if not hessian:
+            return E, grad, None
+        H = sp.coo_matrix((np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))),
+                          shape=(self.n_dof, self.n_dof)).tocsr()
+        return E, grad, H
+
+    def basis_gradients(self, x, curves=None):
+        """dg/dc: for each curve, the (3V, n_knots) derivative of the internal force gradient
+        with respect to its control-point values (E is linear in them)."""
+        out = {}
+        for t, eps, g, _ in self._groups(x):
+            if curves is not None and t.curve not in curves:
+                continue
+            _, d1, _ = self.curves[t.curve].basis(eps)
+            M = out.setdefault(t.curve, np.zeros((self.n_dof, self.curves[t.curve].n)))
+            _, _, dof = self._scatter(t.elems, None)
+            contrib = (t.weight[:, None] * d1)[:, None, :] * g[:, :, None]   # (n, 3k, nk)
+            np.add.at(M, dof.ravel(), contrib.reshape(-1, contrib.shape[-1]))
+        return out
+
+    def basis_energies(self, x, curves=None):
+        """E_j(x) per curve: the energy of each control point's basis (for probes)."""
+        out = {}
+        for t, eps, _, _ in self._groups(x):
+            if curves is not None and t.curve not in curves:
+                continue
+            psi, _, _ = self.curves[t.curve].basis(eps)
+            out[t.curve] = out.get(t.curve, 0.0) + t.weight @ psi
+        return out
+
+    def with_values(self, values) -> "ClothModel":
+        return ClothModel(self.name, self.mesh, self.terms, self.curves, dict(values), self.warp_angle, self._pattern)
+
+    def with_curves(self, curves, values) -> "ClothModel":
+        return ClothModel(self.name, self.mesh, self.terms, dict(curves), dict(values), self.warp_angle, self._pattern)
+
+
+def _warp_frame(uv, warp_angle):
+    c, s = np.cos(warp_angle), np.sin(warp_angle)
+    return uv @ np.array([[c, -s], [s, c]])       # rotate by -warp_angle: warp -> u
+
+
+def _hinge_terms(mesh, uvw, areas, tri_of_hinge_area):
+    hinges = mesh.hinges()
+    e = uvw[hinges[:, 1]] - uvw[hinges[:, 0]]
+    le2 = np.einsum("ni,ni->n", e, e)
+    # discrete shells: (theta - theta_rest)^2 |e| / h_e with h_e a third of the mean height
+    w = 2.0 * 3.0 * le2 / tri_of_hinge_area(hinges)
+    beta = np.arctan2(e[:, 1], e[:, 0])
+    meas = lambda x: geo.dihedral(x, hinges)  # noqa: E731
+    return [Term("bend_warp", hinges, w * np.sin(beta) ** 2, meas),
+            Term("bend_weft", hinges, w * np.cos(beta) ** 2, meas)]
+
+
+def build_model(name: str, mesh: ClothMesh, warp_angle: float = 0.0, curves=None, values=None) -> ClothModel:
+    """Assemble the energy terms of model `name` on `mesh` (uv in the sample frame)."""
+    if name not in MODELS:
+        raise ValueError(f"unknown model {name!r}; expected one of {MODELS}")
+    uvw = _warp_frame(mesh.uv, warp_angle)
+    tris = mesh.triangles
+    areas = np.abs(mesh.areas())
+    terms = []
+
+    if name in ("stvk", "soft_constraints"):
+        beta = geo.shape_coefficients(uvw, tris)
+        if name == "stvk":
+            mu = lambda x: geo.green_diag(x, tris, beta, 0)  # noqa: E731
+            mv = lambda x: geo.green_diag(x, tris, beta, 1)  # noqa: E731
+        else:
+            mu = lambda x: geo.column_stretch(x, tris, beta, 0)  # noqa: E731
+            mv = lambda x: geo.column_stretch(x, tris, beta, 1)  # noqa: E731
+        ms = lambda x: geo.green_shear(x, tris, beta)  # noqa: E731
+        terms += [Term("stretch_warp", tris, areas, mu), Term("stretch_weft", tris, areas, mv),
+                  Term("shear", tris, areas, ms)]
+        tri_area = _hinge_area_lookup(mesh, areas)
+        terms += _hinge_terms(mesh, uvw, areas, tri_area)
+    else:
+        terms += _spring_terms(mesh, warp_angle)
+
+    curves = curves or {c: StiffnessCurve([0.0]) for c in CURVES}
+    values = values or default_values(name)
+    return ClothModel(name, mesh, terms, dict(curves), {k: np.asarray(v, float) for k, v in values.items()}, warp_angle)
+
+
+def _hinge_area_lookup(mesh, areas):
+    """Sum of the rest areas of the two triangles of each hinge."""
+    t = mesh.triangles
+    def f(hinges):
+        key = {}
+        for idx, tri in enumerate(t):
+            for a, b in ((0, 1), (1, 2), (2, 0)):
+                key.setdefault((min(tri[a], tri[b]), max(tri[a], tri[b])), []).append(idx)
+        out = np.empty(len(hinges))
+        for n, (i, j, _, _) in enumerate(hinges):
+            out[n] = areas[key[(min(i, j), max(i, j))]].sum()
+        return out
+    return f
+
+
+def _spring_terms(mesh, warp_angle):
+    if mesh.shape is None:
+        raise ValueError("the spring model needs a grid mesh (ddsim.cloth.mesh.grid_mesh)")
+    if not np.isclose(np.cos(2 * warp_angle) ** 2, 1.0):
+        raise ValueError("the spring model needs the warp along a grid axis (warp_angle 0 or 90 deg)")
+    swap = not np.isclose(np.cos(warp_angle) ** 2, 1.0)
+    nu, nv = mesh.shape
+    vid = np.arange(nu * nv).reshape(nu, nv)
+    uv = mesh.uv
+    hu, hv = uv[vid[1, 0], 0] - uv[vid[0, 0], 0], uv[vid[0, 1], 1] - uv[vid[0, 0], 1]
+    cell = hu * hv
+
+    def springs(a, b, share):
+        pairs = np.column_stack([a.ravel(), b.ravel()])
+        l0 = np.linalg.norm(uv[pairs[:, 1]] - uv[pairs[:, 0]], axis=1)
+        meas = lambda x: geo.spring_strain(x, pairs, l0)  # noqa: E731
+        return pairs, share.ravel(), meas
+
+    def edge_share(n_across, axis_len):
+        s = np.ones(axis_len) * cell
+        s[0] = s[-1] = 0.5 * cell
+        return s
+
+    # springs along u: (i, j)-(i+1, j), each carries a strip of width hv (half on the boundary)
+    su = np.broadcast_to(edge_share(None, nv)[None, :], (nu - 1, nv))
+    sv = np.broadcast_to(edge_share(None, nu)[:, None], (nu, nv - 1))
+    pu, wu, mu = springs(vid[:-1, :], vid[1:, :], su)
+    pv, wv, mv = springs(vid[:, :-1], vid[:, 1:], sv)
+    d1 = springs(vid[:-1, :-1], vid[1:, 1:], np.full((nu - 1, nv - 1), 0.5 * cell))
+    d2 = springs(vid[1:, :-1], vid[:-1, 1:], np.full((nu - 1, nv - 1), 0.5 * cell))
+    bu = springs(vid[:-2, :], vid[2:, :], np.broadcast_to(edge_share(None, nv)[None, :], (nu - 2, nv)))
+    bv = springs(vid[:, :-2], vid[:, 2:], np.broadcast_to(edge_share(None, nu)[:, None], (nu, nv - 2)))
+    names_u, names_v = ("stretch_weft", "stretch_warp") if swap else ("stretch_warp", "stretch_weft")
+    bend_u, bend_v = ("bend_weft", "bend_warp") if swap else ("bend_warp", "bend_weft")
+    return [Term(names_u, pu, wu, mu), Term(names_v, pv, wv, mv),
+            Term("shear", d1[0], d1[1], d1[2]), Term("shear", d2[0], d2[1], d2[2]),
+            Term(bend_u, bu[0], bu[1], bu[2]), Term(bend_v, bv[0], bv[1], bv[2])]
+
+
+def default_values(name):
+    """Starting control-point values: plausible cloth magnitudes, refined by the fit."""
+    if name == "spring":
+        return {"stretch_warp": [200.0], "stretch_weft": [200.0], "shear": [50.0],
+                "bend_warp": [20.0], "bend_weft": [20.0]}
+    return {"stretch_warp": [200.0], "stretch_weft": [200.0], "shear": [30.0],
+            "bend_warp": [2e-6], "bend_weft": [2e-6]}

@@ -1,0 +1,76 @@
+"""Newton's method with line search for static equilibrium (minimum of the total energy)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+
+class SolveError(RuntimeError):
+    pass
+
+
+@dataclass
+class NewtonInfo:
+    iterations: int
+    energy: float
+    grad_norm: float
+    converged: bool
+    regularized: int = 0
+
+
+def factorize(H):
+    """Sparse LU of the (symmetric) Hessian; SuperLU with the symmetric-friendly ordering."""
+    return spla.splu(sp.csc_matrix(H), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                     options={"SymmetricMode": True})
+
+
+def newton(fun, y0, tol=1e-8, max_iter=200, max_step=None, label=""):
+    """Minimize fun(y) -> (E, g, H). Newton steps, regularized (H + mu D) where H is not
+    positive definite along the step, backtracking (Armijo) line search on E.
+
+    tol: max-norm of the gradient (force units, N). max_step: cap on the max-norm of a step (m).
+    """
+    y = np.array(y0, dtype=float)
+    E, g, H = fun(y)
+    reg_count, mu = 0, 0.0
+    for it in range(max_iter):
+        gn = float(np.abs(g).max()) if g.size else 0.0
+        if gn < tol:
+            return y, NewtonInfo(it, E, gn, True, reg_count)
+        diag = np.abs(H.diagonal()) + 1e-12
+        step = None
+        for _ in range(30):
+            try:
+                A = H if mu == 0 else H + sp.diags(mu * diag)
+                d = -factorize(A).solve(g)
+                if np.all(np.isfinite(d)) and d @ g < -1e-14 * np.linalg.norm(d) * np.linalg.norm(g):
+                    step = d
+                    break
+            except RuntimeError:        # singular factor
+                pass
+            mu = max(4 * mu, 1e-8)
+            reg_count += 1
+        if step is None:
+            raise SolveError(f"{label}: no descent direction found (|g| = {gn:.3e})")
+        if max_step is not None:
+            m = np.abs(step).max()
+            if m > max_step:
+                step *= max_step / m
+        t, slope = 1.0, float(step @ g)
+        while True:
+            En, gn_, Hn = fun(y + t * step)
+            if En <= E + 1e-4 * t * slope or t < 1e-10:
+                break
+            t *= 0.5
+        if t < 1e-10 and En > E:
+            if mu == 0:
+                mu = 1e-6
+                continue
+            raise SolveError(f"{label}: line search failed (|g| = {gn:.3e})")
+        y, E, g, H = y + t * step, En, gn_, Hn
+        mu = mu * 0.1 if mu > 1e-8 else 0.0
+    gn = float(np.abs(g).max())
+    return y, NewtonInfo(max_iter, E, gn, gn < tol, reg_count)
