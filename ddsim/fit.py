@@ -4,6 +4,7 @@ positions simulated under the measured forces, CasADi/IPOPT with adjoint gradien
 Gauss-Newton Hessian, control points inserted where the error stays high."""
 from __future__ import annotations
 
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -76,7 +77,7 @@ class Problem:
             return r, None
         return r, np.concatenate([J.reshape(-1, J.shape[-1]) for J in Js])
 
-    def _frame_jacobian(self, e, model, bc, x, vals):
+    def _frame_jacobian(self, e, model, bc, x, vals, return_dx=False):
         cols = model.basis_gradients(x, curves=self.free)
         C = np.hstack([cols[c] * vals[c][None, :] for c in self.free])   # d g / d q (log values)
         dx, _ = e.scene.sensitivities(x, bc, model, C)
@@ -85,7 +86,7 @@ class Problem:
         dp = dp.reshape(dp.shape[0], 3, C.shape[1])
         if e.proj is not None:
             dp = np.einsum("dk,pkq->pdq", e.proj[1], dp)
-        return dp
+        return (dp, dx) if return_dx else dp
 
 
 class _Memo:
@@ -156,21 +157,40 @@ def _callbacks(memo, n):
     return Obj()
 
 
-def optimize(problem: Problem, max_iter=40):
+def _bounds(problem, q0, span):
+    """Box around the start (a factor exp(span) either way) inside the physical bounds: trial points
+    far from the data's basin only cost failed simulations."""
+    kind = lambda c: "bending" if c.startswith("bend") else "membrane"  # noqa: E731
+    lo = np.concatenate([np.full(problem.curves[c].n, LOG_BOUNDS[kind(c)][0]) for c in problem.free])
+    hi = np.concatenate([np.full(problem.curves[c].n, LOG_BOUNDS[kind(c)][1]) for c in problem.free])
+    return np.maximum(lo, q0 - span), np.minimum(hi, q0 + span)
+
+
+def optimize(problem: Problem, max_iter=40, span=np.log(20.0), recentre=3):
     """Minimize 1/2 |r(q)|^2 over log control-point values with IPOPT (CasADi nlpsol)."""
-    q0 = problem.pack()
+    for _ in range(recentre):
+        q0 = problem.pack()
+        lb, ub = _bounds(problem, q0, span)
+        qs, cost, st = _ipopt(problem, q0, lb, ub, max_iter)
+        at_bound = np.any((np.isclose(qs, lb, atol=1e-3) & (lb > q0 - span - 1e-9) & (lb > -np.inf))
+                          | np.isclose(qs, ub, atol=1e-3))
+        if not at_bound:
+            break
+    return qs, cost, st
+
+
+def _ipopt(problem, q0, lb, ub, max_iter):
     n = len(q0)
-    lb = np.concatenate([np.full(problem.curves[c].n, LOG_BOUNDS["bending" if c.startswith("bend") else "membrane"][0])
-                         for c in problem.free])
-    ub = np.concatenate([np.full(problem.curves[c].n, LOG_BOUNDS["bending" if c.startswith("bend") else "membrane"][1])
-                         for c in problem.free])
     memo = _Memo(problem)
     obj = _callbacks(memo, n)
+    n0 = problem.n_evals
     q = ca.MX.sym("q", n)
     solver = ca.nlpsol("fit", "ipopt", {"x": q, "f": obj(q)},
                        {"ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": int(max_iter),
-                        "ipopt.tol": 1e-7, "ipopt.acceptable_tol": 1e-5, "ipopt.acceptable_iter": 3,
-                        "ipopt.hessian_approximation": "exact", "ipopt.sb": "yes"})
+                        "ipopt.tol": 1e-6, "ipopt.acceptable_tol": 1e-3, "ipopt.acceptable_iter": 2,
+                        "ipopt.acceptable_obj_change_tol": 1e-6, "ipopt.mu_strategy": "adaptive",
+                        "ipopt.hessian_approximation": "exact", "ipopt.sb": "yes",
+                        "ipopt.max_wall_time": 120.0})
     sol = solver(x0=q0, lbx=lb, ubx=ub)
     qs = np.asarray(sol["x"]).ravel()
     stats = solver.stats()
@@ -178,6 +198,7 @@ def optimize(problem: Problem, max_iter=40):
     if r is None:
         raise SolveError("the fitted parameters do not give a converged simulation")
     problem.values = problem.unpack(qs)
+    log(f"    ipopt {stats.get('return_status')}: {stats.get('iter_count')} it, {problem.n_evals - n0} simulations")
     return qs, float(r @ r), {"status": stats.get("return_status"), "iterations": int(stats.get("iter_count", 0))}
 
 
@@ -199,6 +220,8 @@ def scale_search(problem: Problem, factors=(0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0
 
 def curve_strains(problem: Problem, curve):
     """Typical strain magnitude of `curve`'s elements per frame (90th percentile), at the current fit."""
+    if any((e.name, f) not in problem.cache for e in problem.experiments for f in range(e.n_frames)):
+        problem.evaluate(problem.pack(), jacobian=False)
     out = []
     for e in problem.experiments:
         model = e.scene.model.with_curves(problem.curves, problem.values)
@@ -288,3 +311,168 @@ def model_from_fit(fit, mesh, warp_angle=0.0):
     curves = {c: StiffnessCurve(p[c]["knots"]) for c in CURVES}
     values = {c: np.asarray(p[c]["values"], float) for c in CURVES}
     return build_model(fit["model"], mesh, warp_angle, curves=curves, values=values)
+
+
+# --- the stage: fit, posterior, references, plots ---------------------------------------------
+
+def strain_range(problem, curve):
+    """95th percentile of the strain (probe measure) the fitting experiments reached for `curve`."""
+    from ddsim import geometry as geo
+    from ddsim.cloth.models import _warp_frame
+    vals = []
+    for e in problem.experiments:
+        mesh = e.scene.model.mesh
+        for f in range(e.n_frames):
+            x = problem.cache.get((e.name, f))
+            if x is None:
+                continue
+            if curve in ("stretch_warp", "stretch_weft", "shear"):
+                beta = geo.shape_coefficients(_warp_frame(mesh.uv, e.scene.model.warp_angle), mesh.triangles)
+                s = (geo.green_shear(x, mesh.triangles, beta)[0] if curve == "shear"
+                     else geo.green_diag(x, mesh.triangles, beta, 0 if curve == "stretch_warp" else 1)[0])
+            else:
+                h = mesh.hinges()
+                th = geo.dihedral_angle(x, h)[0]
+                e_uv = _warp_frame(mesh.uv[h[:, 1]] - mesh.uv[h[:, 0]], e.scene.model.warp_angle)
+                sel = (np.abs(e_uv[:, 1]) > np.abs(e_uv[:, 0])) == (curve == "bend_warp")
+                le = np.linalg.norm(e_uv, axis=1)
+                d = np.abs(mesh.areas()).mean() * 2 / le * (2.0 / 3.0)   # centroid distance across the edge
+                s = (th / d)[sel]
+            vals.append(np.abs(s))
+    return float(np.percentile(np.concatenate(vals), 95)) if vals else 0.0
+
+
+def references(model_name, problem, chain_q, q_slices, exps_by_curve):
+    """Effective stiffness (probe) at a reference strain inside the measured range, with 90% CI."""
+    from ddsim.cloth.probes import probe_rows
+    ref, bands = {}, {}
+    for c in CURVES:
+        sub = exps_by_curve.get(c)
+        if not sub:
+            continue
+        smax = strain_range(sub, c)
+        if smax <= 0:
+            continue
+        at = 0.5 * smax
+        units = UNITS[c]           # probes are continuum quantities, whatever the model's own units
+        grid = np.linspace(0.05 * smax, 1.1 * smax, 24)
+        rows_at = probe_rows(model_name, problem.curves, c, at)
+        def K(rows, vals):
+            return sum(rows[k] @ vals[k] for k in rows)
+        samples = np.exp(chain_q)
+        def per_sample(rows):
+            out = 0.0
+            for k in rows:
+                out = out + samples[:, q_slices[k]] @ rows[k]
+            return out
+        ks = per_sample(rows_at)
+        ref[c] = {"value": float(K(rows_at, problem.values)), "units": units, "at": at,
+                  "measure": "Green strain" if c.startswith("stretch") else
+                  ("engineering shear strain" if c == "shear" else "curvature (1/m)"),
+                  "ci90": [float(np.percentile(ks, 5)), float(np.percentile(ks, 95))]}
+        med, lo, hi = [], [], []
+        for s in grid:
+            rows = probe_rows(model_name, problem.curves, c, s)
+            v = per_sample(rows)
+            med.append(K(rows, problem.values)), lo.append(np.percentile(v, 5)), hi.append(np.percentile(v, 95))
+        bands[c] = {"strain": grid, "median": np.array(med), "lo": np.array(lo), "hi": np.array(hi),
+                    "units": units, "at": at, "measure": ref[c]["measure"]}
+    return ref, bands
+
+
+def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
+    """`ddsim fit`: fit, sample the posterior, write the fit json, the posterior npz and plots."""
+    from ddsim import plots
+    from ddsim.cloth.errors import experiment_errors
+    from ddsim.io import read_bundle, write_fit, write_posterior
+    from ddsim.posterior import LinearPosterior, linearize, sample
+
+    bundles = [read_bundle(p) for p in bundle_paths]
+    fitb = [b for b in bundles if b.experiment.get("role", "fit") == "fit"]
+    if not fitb:
+        raise ValueError(f"no fitting experiment among {', '.join(map(str, bundle_paths))} (experiment.role 'fit')")
+    specimen = fitb[0].specimen["name"]
+    result, exps = fit_model(fitb, model_name, cfg.get("divisions", 12), cfg.get("max_knots", 3),
+                             cfg.get("max_iter", 40), _frame_step(cfg, fitb))
+    t_post = time.time()
+    # posterior over every curve's control points, on every fitting experiment
+    curves = {c: StiffnessCurve(result["parameters"][c]["knots"]) for c in CURVES}
+    values = {c: np.asarray(result["parameters"][c]["values"]) for c in CURVES}
+    fitted = [c for c in CURVES if any(c in s.get("history", [{}])[0].get("knots", {})
+                                       for s in result["stages"] if not s.get("skipped"))]
+    prob = Problem(exps, curves, values, tuple(fitted))
+    frames, cords = linearize(prob)
+    noise = {k: max(float(b.noise.get(k, 0.0)) for b in fitb) for k in ("position_m", "force_rel", "force_offset_N")}
+    q_fit = prob.pack()
+    lb, ub = _bounds(prob, q_fit, np.inf)
+    sig0 = []
+    for ei in range(len(exps)):
+        r = np.concatenate([fr["r"] for fr in frames if fr["exp"] == ei])
+        sig0.append(max(float(np.sqrt(np.mean(r ** 2))), 1e-7))
+    post = LinearPosterior(frames, len(exps), q_fit, (lb, ub), noise["force_rel"], noise["force_offset_N"])
+    pc = cfg.get("posterior", {})
+    log(f"{model_name}: sampling posterior ({post.ndim} parameters)")
+    chain, logp, acc = sample(post, np.asarray(sig0), int(cfg.get("seed", 0)), pc.get("walkers", 32),
+                              pc.get("steps", 1200), pc.get("burn", 400))
+    slices, i = {}, 0
+    for c in prob.free:
+        slices[c] = slice(i, i + curves[c].n)
+        i += curves[c].n
+    by_curve = {}
+    for stage, free, types in STAGES:
+        sel = [e for e in exps if e.type in types]
+        for c in free:
+            if sel and c in prob.free:
+                by_curve[c] = Problem(sel, curves, values, (c,), prob.cache)
+    ref, bands = references(model_name, prob, chain[:, :post.nq], slices, by_curve)
+    # errors on the fitting experiments at the fit
+    errors = {}
+    for e in exps:
+        model = e.scene.model.with_curves(curves, values)
+        errors[e.name], _ = experiment_errors(e, model, prob.cache)
+    names = ([f"log_{c}_{j}" for c in prob.free for j in range(curves[c].n)]
+             + [f"log_sigma_{e.name}" for e in exps] + [f"bias_{exps[ei].name}_{k}_{c}" for ei, k, c in cords][:post.nb])
+    result.update({"specimen": specimen, "reference": ref, "errors": errors,
+                   "posterior": {"method": "emcee on the forward model linearized at the fit",
+                                 "acceptance": acc, "samples": int(len(chain)), "seconds": time.time() - t_post,
+                                 "sigma_fit_m": {e.name: s for e, s in zip(exps, sig0)}},
+                   "noise": noise})
+    plots.stiffness_curves(os.path.join(plots_dir, f"{model_name}_stiffness.png"), model_name, bands)
+    _band_plots(plots_dir, model_name, exps, frames, chain[:, :post.nq], q_fit)
+    write_posterior(posterior_out, chain, names, logp)
+    write_fit(out, result)
+    log(f"{model_name}: done in {result['fit_seconds']:.1f} s fit + {time.time() - t_post:.1f} s posterior")
+    return result
+
+
+def _frame_step(cfg, bundles):
+    n = int(cfg.get("frames_per_experiment", 0) or 0)
+    if n <= 0:
+        return 1
+    return max(1, int(np.ceil(max(b.n_frames for b in bundles) / n)))
+
+
+def _band_plots(plots_dir, model_name, exps, frames, chain_q, q_fit):
+    """Force-displacement of each force-driven fitting experiment, with the 90% credible band."""
+    from ddsim import plots
+    rng = np.random.default_rng(0)
+    pick = chain_q[rng.choice(len(chain_q), size=min(400, len(chain_q)), replace=False)] - q_fit
+    for ei, e in enumerate(exps):
+        fr = [f for f in frames if f["exp"] == ei and f["disp"] is not None]
+        if not fr or e.type not in ("stretch", "shear"):
+            continue
+        k = e.scene.driven[0]
+        F = np.array([np.linalg.norm(e.frames[f["frame"]].forces[k]) for f in fr])
+        axis = np.array([e.frames[f["frame"]].forces[k] for f in fr]).sum(0)
+        axis = axis / (np.linalg.norm(axis) + 1e-30)
+        sim = np.array([f["disp"] @ axis for f in fr]) * 1e3
+        d_s = np.array([pick @ (f["ddisp"].T @ axis) for f in fr]).T * 1e3 + sim   # (S, T)
+        meas = []
+        for f in fr:
+            T = e.frames[f["frame"]].poses[k]
+            meas.append((np.asarray(T)[:3, 3]) @ axis * 1e3)
+        plots.force_displacement(os.path.join(plots_dir, f"{model_name}_{e.name}_force.png"),
+                                 f"{e.name}: {model_name} fit", [
+            {"label": "measured", "disp_mm": np.array(meas), "force_N": F, "style": "k.-"},
+            {"label": f"{model_name} (90% band)", "disp_mm": sim, "force_N": F, "style": "-", "color": "C0",
+             "band": (np.percentile(d_s, 5, axis=0), np.percentile(d_s, 95, axis=0))}])

@@ -117,14 +117,13 @@ def dihedral(x, hinges, h: float | None = None):
     le = np.linalg.norm(x[hinges[:, 1]] - x[hinges[:, 0]], axis=1)
     step = (h if h is not None else 1e-6) * le
     loc = x[hinges].reshape(n, 12)
-    hess = np.empty((n, 12, 12))
-    for m in range(12):
-        g = []
-        for sgn in (1.0, -1.0):
-            y = loc.copy()
-            y[:, m] += sgn * step
-            pts = y.reshape(n * 4, 3)
-            g.append(dihedral_angle(pts, np.arange(4 * n).reshape(n, 4))[1])
-        hess[:, m, :] = (g[0] - g[1]) / (2 * step[:, None])
+    # all 24 perturbed copies of every hinge in one vectorized call
+    pert = np.repeat(loc[None, None], 2, axis=1).repeat(12, axis=0)       # (12, 2, n, 12)
+    m = np.arange(12)
+    pert[m, 0, :, m] += step
+    pert[m, 1, :, m] -= step
+    pts = pert.reshape(-1, 3)
+    g = dihedral_angle(pts, np.arange(len(pts)).reshape(-1, 4))[1].reshape(12, 2, n, 12)
+    hess = ((g[:, 0] - g[:, 1]) / (2 * step[None, :, None])).transpose(1, 0, 2)
     hess = 0.5 * (hess + hess.transpose(0, 2, 1))
     return theta, grad, hess

@@ -60,12 +60,20 @@ def newton(fun, y0, tol=1e-8, max_iter=200, max_step=None, label=""):
             if m > max_step:
                 step *= max_step / m
         t, slope = 1.0, float(step @ g)
+        roundoff = 1e-13 * max(1.0, abs(E))
         while True:
             En, gn_, Hn = fun(y + t * step)
-            if En <= E + 1e-4 * t * slope or t < 1e-10:
+            if En <= E + 1e-4 * t * slope:
+                break
+            # near the minimum the energy stops resolving progress: judge by the gradient then
+            if abs(En - E) <= roundoff and np.abs(gn_).max() < gn:
                 break
             t *= 0.5
-        if t < 1e-10 and En > E:
+            if t < 1e-10:
+                break
+        if t < 1e-10:
+            if gn < 100 * tol:
+                return y, NewtonInfo(it, E, gn, True, reg_count)
             if mu == 0:
                 mu = 1e-6
                 continue

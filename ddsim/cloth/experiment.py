@@ -40,6 +40,11 @@ class Experiment:
             p = (p - o) @ A.T
         return p
 
+    def predict_delta(self, dx):
+        """Change of the observed quantity for a change dx (V, 3) of the fitting-mesh positions."""
+        p = self.S @ dx
+        return p if self.proj is None else p @ self.proj[1].T
+
     def residual(self, f, x):
         """Position residual (P, d) of frame f; zero where unobserved."""
         r = self.predict(x) - self.obs[f]

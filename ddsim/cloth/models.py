@@ -29,11 +29,11 @@ MEASURES = {
                "shear": "diagonal spring strain l/l0-1", "bend_warp": "skip-spring strain l/l0-1",
                "bend_weft": "skip-spring strain l/l0-1"},
     "soft_constraints": {"stretch_warp": "stretch condition |F_u|-1", "stretch_weft": "stretch condition |F_v|-1",
-                         "shear": "shear condition F_u.F_v", "bend_warp": "dihedral angle (rad)",
-                         "bend_weft": "dihedral angle (rad)"},
+                         "shear": "shear condition F_u.F_v", "bend_warp": "hinge curvature theta/d (1/m)",
+                         "bend_weft": "hinge curvature theta/d (1/m)"},
     "stvk": {"stretch_warp": "Green strain G_uu", "stretch_weft": "Green strain G_vv",
-             "shear": "engineering shear 2 G_uv", "bend_warp": "dihedral angle (rad)",
-             "bend_weft": "dihedral angle (rad)"},
+             "shear": "engineering shear 2 G_uv", "bend_warp": "hinge curvature theta/d (1/m)",
+             "bend_weft": "hinge curvature theta/d (1/m)"},
 }
 UNITS = {"stretch_warp": "N/m", "stretch_weft": "N/m", "shear": "N/m", "bend_warp": "N m", "bend_weft": "N m"}
 UNITS_SPRING_BEND = "N/m"
@@ -149,13 +149,22 @@ def _warp_frame(uv, warp_angle):
 
 
 def _hinge_terms(mesh, uvw, areas, tri_of_hinge_area):
+    """Discrete shells (Grinspun et al. 2003; notes ch. 5): W = sum_e k (theta_e - theta_e0)^2 |e| / h_e,
+    h_e a third of the mean height of the edge's triangles. The stiffness curve is a function of the
+    hinge curvature kappa_e = theta_e / d_e (d_e = 2 (A0 + A1) / (3 |e|), the distance between the
+    triangles' centroids), which unlike theta does not change with the mesh resolution."""
     hinges = mesh.hinges()
     e = uvw[hinges[:, 1]] - uvw[hinges[:, 0]]
     le2 = np.einsum("ni,ni->n", e, e)
-    # discrete shells: (theta - theta_rest)^2 |e| / h_e with h_e a third of the mean height
-    w = 2.0 * 3.0 * le2 / tri_of_hinge_area(hinges)
+    a01 = tri_of_hinge_area(hinges)
+    d = 2.0 * a01 / (3.0 * np.sqrt(le2))
+    # constant k: k theta^2 |e|/h_e = 2 Psi(theta) * 3|e|^2/(A0+A1) = w Psi(kappa) with w below
+    w = 2.0 * 3.0 * le2 / a01 * d ** 2
     beta = np.arctan2(e[:, 1], e[:, 0])
-    meas = lambda x: geo.dihedral(x, hinges)  # noqa: E731
+
+    def meas(x):
+        th, g, h = geo.dihedral(x, hinges)
+        return th / d, g / d[:, None], h / d[:, None, None]
     return [Term("bend_warp", hinges, w * np.sin(beta) ** 2, meas),
             Term("bend_weft", hinges, w * np.cos(beta) ** 2, meas)]
 

@@ -39,12 +39,24 @@ def _bend_map(curve, kappa, uv):
     return x
 
 
+def _hinge_area(mesh):
+    """Rest area the hinges stand for: a third of each of a hinge's two triangles."""
+    a = np.abs(mesh.areas())
+    e = np.sort(mesh.triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    _, inv, cnt = np.unique(e, axis=0, return_inverse=True, return_counts=True)
+    interior = (cnt[inv.ravel()] == 2).reshape(-1, 3).sum(1)
+    return float((a * interior).sum() / 3.0)
+
+
 def probe_rows(model_name, curves, curve, strain, divisions=12, size=0.05, warp_angle=0.0, rel=1e-4):
     """Row a with K(strain) = a . c for `curve` of model `model_name` with StiffnessCurves `curves`."""
     mesh = grid_mesh(size, size, divisions, divisions)
     model = build_model(model_name, mesh, warp_angle, curves={k: curves[k] for k in curves},
                         values={k: np.ones(curves[k].n) for k in curves})
     area = np.abs(mesh.areas()).sum()
+    if curve in BENDING:
+        # hinges cover a third of each of their two triangles: the boundary strip has none
+        area = _hinge_area(mesh)
     members = MEMBRANE if curve in MEMBRANE else BENDING
     h = rel * max(abs(strain), 1e-3)
 

@@ -13,9 +13,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from ddsim.solve import factorize, newton
+from ddsim.solve import SolveError, factorize, newton
 
-CONTACT_DEPTH = 2e-5   # m: penetration of a vertex resting on a support under its own weight
+CONTACT_DEPTH = 2e-6   # m: penetration of a vertex resting on a support under its own weight
 
 
 @dataclass
@@ -109,27 +109,36 @@ class Scene:
                 f = np.asarray(bc.forces[k]) + clip.mass * g
                 E -= float(f @ t)
                 grad[v] -= f / len(v)
-        hd = np.zeros(len(x))
+        Ec, gc, blocks = self.contact(x)
+        return E + Ec, grad + gc, blocks
+
+    def contact(self, x):
+        """Supports are solids {d < 0, xi < 0} (table top d, edge face xi): a vertex inside is pushed
+        out through the nearer face, penalty 1/2 k depth^2. The energy stays continuous across
+        the edge, which a plane switched off beyond the edge is not."""
+        E, grad = 0.0, np.zeros_like(x)
+        blocks = np.zeros((len(x), 3, 3))
         for s in self.supports:
-            d = (x - s.point) @ s.normal
-            act = d < 0
+            depth = -((x - s.point) @ s.normal)
+            normal = np.broadcast_to(s.normal, x.shape)
             if s.edge_point is not None:
-                act &= (x - s.edge_point) @ s.edge_normal <= 0
-            pen = np.where(act, d, 0.0)
+                side = -((x - s.edge_point) @ s.edge_normal)
+                use_edge = side < depth
+                depth = np.minimum(depth, side)
+                normal = np.where(use_edge[:, None], s.edge_normal, normal)
+            pen = np.maximum(depth, 0.0)
             E += 0.5 * float(self.kc @ pen ** 2)
-            grad += (self.kc * pen)[:, None] * s.normal
-            hd += np.where(act, self.kc, 0.0)
-        return E, grad, hd, [s.normal for s in self.supports]
+            grad -= (self.kc * pen)[:, None] * normal
+            blocks += np.where(pen > 0, self.kc, 0.0)[:, None, None] * np.einsum("vi,vj->vij", normal, normal)
+        return E, grad, blocks
 
     def total(self, x, bc, model=None, hessian=True):
         model = model or self.model
         E, g, H = model.energy(x, hessian=hessian)
-        Ee, ge, hd, normals = self.external(x, bc)
+        Ee, ge, blocks = self.external(x, bc)
         E += Ee
         g = g + ge.ravel()
-        if hessian and np.any(hd):
-            n = normals[0]
-            blocks = np.einsum("v,ij->vij", hd, np.outer(n, n))
+        if hessian and np.any(blocks):
             V = len(x)
             r = (3 * np.arange(V)[:, None, None] + np.arange(3)[:, None]).repeat(3, 2)
             c = r.transpose(0, 2, 1)
@@ -146,6 +155,9 @@ class Scene:
             return E, self.Bt @ g, (self.Bt @ H @ self.B).tocsr()
 
         y, info = newton(fun, self.to_y(x0, bc), tol=tol, max_step=0.02, label=label)
+        if not info.converged:
+            raise SolveError(f"{label}: Newton did not converge in {info.iterations} iterations "
+                             f"(|g| = {info.grad_norm:.3e} N)")
         return self.to_x(y, bc, off), info
 
     def reduced_hessian(self, x, bc, model=None):

@@ -1,0 +1,5 @@
+import sys
+
+from ddsim.cli import main
+
+sys.exit(main())
