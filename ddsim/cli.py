@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 
@@ -85,6 +86,8 @@ def main(argv=None):
     try:
         args.func(args)
     except ValueError as err:          # format and config errors name the file and field
+        if os.environ.get("DDSIM_TRACEBACK"):
+            raise
         print(f"ddsim {args.command}: {err}", file=sys.stderr)
         return 2
     return 0

@@ -232,10 +232,17 @@ def curve_strains(problem: Problem, curve):
     return np.asarray(out)
 
 
-def fit_stage(problem: Problem, max_knots=3, max_iter=40, min_gain=0.05):
-    """Fit the free curves with a constant stiffness, then insert control points while they help."""
+def significant(cost_old, cost_new, n_obs, extra=1):
+    """BIC test for one more control point: n ln(cost_old / cost_new) > extra * ln(n)."""
+    return np.isfinite(cost_new) and n_obs * np.log(cost_old / cost_new) > extra * np.log(n_obs)
+
+
+def fit_stage(problem: Problem, max_knots=3, max_iter=40):
+    """Fit the free curves with a constant stiffness, then insert control points while the gain is
+    significant (BIC) - the notes' control-point insertion where the error stays high."""
     factor, _ = scale_search(problem)
     q, cost, st = optimize(problem, max_iter)
+    n_obs = int(sum(np.count_nonzero(e.weight) * (3 if e.proj is None else 2) for e in problem.experiments))
     history = [{"knots": {c: problem.curves[c].knots.tolist() for c in problem.free}, "cost": cost, **st,
                 "start_factor": factor}]
     log(f"  constant stiffness: cost {cost:.4g} ({st['status']}, {st['iterations']} it)")
@@ -262,10 +269,10 @@ def fit_stage(problem: Problem, max_knots=3, max_iter=40, min_gain=0.05):
             problem.curves = dict(problem.curves)
             problem.curves[c] = new
             try:
-                q, cost_new, st = optimize(problem, max_iter)
+                q, cost_new, st = optimize(problem, max(10, max_iter // 2), recentre=1)
             except SolveError:
                 cost_new = np.inf
-            if cost_new < (1 - min_gain) * cost:
+            if significant(cost, cost_new, n_obs):
                 cost = cost_new
                 improved = True
                 history.append({"inserted": {c: cand}, "cost": cost, **st})
@@ -398,8 +405,7 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
     # posterior over every curve's control points, on every fitting experiment
     curves = {c: StiffnessCurve(result["parameters"][c]["knots"]) for c in CURVES}
     values = {c: np.asarray(result["parameters"][c]["values"]) for c in CURVES}
-    fitted = [c for c in CURVES if any(c in s.get("history", [{}])[0].get("knots", {})
-                                       for s in result["stages"] if not s.get("skipped"))]
+    fitted = [c for (stage, free, _), s in zip(STAGES, result["stages"]) if not s.get("skipped") for c in free]
     prob = Problem(exps, curves, values, tuple(fitted))
     frames, cords = linearize(prob)
     noise = {k: max(float(b.noise.get(k, 0.0)) for b in fitb) for k in ("position_m", "force_rel", "force_offset_N")}

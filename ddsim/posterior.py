@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from ddsim.cloth.experiment import initial_positions
+from ddsim.solve import factorize
 
 
 def linearize(problem, jac_curves=None):
@@ -35,6 +36,7 @@ def linearize(problem, jac_curves=None):
             if x0 is None:
                 x0 = initial_positions(e, f, x_prev, bc_prev)
             x, _ = e.scene.solve(bc, x0, model)
+            problem.cache[(e.name, f)] = x
             x_prev, bc_prev = x, bc
             mask = (e.weight[f] > 0)
             r = e.residual(f, x)[mask]
@@ -44,16 +46,14 @@ def linearize(problem, jac_curves=None):
             U = np.zeros(r.shape + (ncord,))
             T = np.zeros(ncord)
             if e.cords:
-                lu = None
-                from ddsim.solve import factorize
                 lu = factorize(e.scene.reduced_hessian(x, bc, model))
                 for j, (ej, k, c) in enumerate(cords_all):
                     if ej != ei:
                         continue
                     tension, direction = e.cords[k][c]
                     col = e.scene.force_columns(k) @ direction[f]
-                    dx = e.scene.B @ lu.solve(col)
-                    dp = e.predict_delta(dx.reshape(-1, 3))[mask]
+                    dxc = e.scene.B @ lu.solve(col)
+                    dp = e.predict_delta(dxc.reshape(-1, 3))[mask]
                     U[..., j] = dp
                     T[j] = tension[f]
             # driven-clip displacement (for force-displacement bands) and its Jacobian

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ddsim.cloth.mesh import ClothMesh, grid_mesh, interpolation_matrix, locate
+from ddsim.cloth.mesh import ClothMesh, conforming_lines, grid_mesh, interpolation_matrix, locate
 from ddsim.cloth.statics import ClipBC, FrameBC, Scene, SupportPlane
 
 
@@ -52,24 +52,34 @@ class Experiment:
 
 
 def fitting_mesh(bundle, divisions: int) -> ClothMesh:
-    """A regular grid over the bounding box of the bundle's rest mesh; `divisions` on the longer side."""
+    """A grid over the bounding box of the bundle's rest mesh, `divisions` on the longer side, with
+    grid lines on the inner edges of the bar clips so that the clamped strip is the measured one."""
     lo, hi = bundle.rest_uv.min(0), bundle.rest_uv.max(0)
     size = hi - lo
     n = np.maximum(2, np.round(divisions * size / size.max()).astype(int))
-    m = grid_mesh(size[0], size[1], int(n[0]), int(n[1]))
-    m.uv = m.uv + lo
-    return m
+    req = ([], [])
+    for c in bundle.clips:
+        if c.shape != "bar":
+            continue
+        uv = bundle.rest_uv[c.vertices]
+        ext = np.ptp(uv, axis=0)
+        a = int(np.argmin(ext / size))            # the clip's depth direction (across its edge)
+        inner = uv[:, a].max() if uv[:, a].mean() < 0.5 * (lo[a] + hi[a]) else uv[:, a].min()
+        req[a].append(inner)
+    lines = [conforming_lines(lo[k], hi[k], int(n[k]), req[k]) for k in (0, 1)]
+    return grid_mesh(0, 0, 0, 0, us=lines[0], vs=lines[1])
 
 
 def _clip_vertices(mesh, bundle, clip, spacing):
     """Fitting-mesh vertices inside the clamped region of a bundle clip."""
     uv = bundle.rest_uv[clip.vertices]
-    tol = 0.5 * spacing + 1e-9
     if clip.shape == "round":
+        tol = 0.5 * spacing
         c = uv.mean(0)
         r = np.linalg.norm(uv - c, axis=1).max() + tol
         inside = np.linalg.norm(mesh.uv - c, axis=1) <= r
     else:
+        tol = 1e-3 * spacing          # the grid has lines on the clip's edges
         lo, hi = uv.min(0) - tol, uv.max(0) + tol
         inside = np.all((mesh.uv >= lo) & (mesh.uv <= hi), axis=1)
     ids = np.flatnonzero(inside)
@@ -81,7 +91,7 @@ def _clip_vertices(mesh, bundle, clip, spacing):
 def build_experiment(bundle, model_factory, divisions: int, frame_step: int = 1) -> Experiment:
     """Map a bundle onto a fitting mesh; model_factory(mesh, warp_angle) builds the cloth model."""
     mesh = fitting_mesh(bundle, divisions)
-    spacing = float(np.min(mesh.uv.max(0) - mesh.uv.min(0)) / (max(mesh.shape) - 1))
+    spacing = float(np.max(np.ptp(mesh.uv, axis=0)) / (max(mesh.shape) - 1))
     bmesh = ClothMesh(bundle.rest_uv, bundle.triangles)
     tri, w = locate(bmesh, mesh.uv)
     rest_xyz = np.einsum("pk,pkd->pd", w, bundle.rest_xyz[bundle.triangles[tri]])

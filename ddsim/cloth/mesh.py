@@ -48,25 +48,37 @@ class ClothMesh:
         return np.unique(u[cnt == 1])
 
 
-def grid_mesh(width: float, height: float, nu: int, nv: int, pattern: str = "alternating") -> ClothMesh:
+def grid_mesh(width: float, height: float, nu: int, nv: int, pattern: str = "alternating",
+              us=None, vs=None) -> ClothMesh:
     """Regular (nu+1) x (nv+1) grid over [0, width] x [0, height]; `pattern` picks the diagonals.
 
     "alternating" flips the diagonal in a checkerboard (less directional bias);
-    "uniform" uses one diagonal direction everywhere.
+    "uniform" uses one diagonal direction everywhere. `us`, `vs` give the grid lines
+    explicitly (a tensor-product grid that need not be uniform).
     """
-    us, vs = np.linspace(0.0, width, nu + 1), np.linspace(0.0, height, nv + 1)
+    us = np.linspace(0.0, width, nu + 1) if us is None else np.asarray(us, float)
+    vs = np.linspace(0.0, height, nv + 1) if vs is None else np.asarray(vs, float)
+    nu, nv = len(us) - 1, len(vs) - 1
     U, V = np.meshgrid(us, vs, indexing="ij")
     uv = np.column_stack([U.ravel(), V.ravel()])
-    vid = lambda i, j: i * (nv + 1) + j  # noqa: E731
-    tris = []
-    for i in range(nu):
-        for j in range(nv):
-            a, b, c, d = vid(i, j), vid(i + 1, j), vid(i + 1, j + 1), vid(i, j + 1)
-            if pattern == "alternating" and (i + j) % 2:
-                tris += [(a, b, d), (b, c, d)]
-            else:
-                tris += [(a, b, c), (a, c, d)]
-    return ClothMesh(uv, np.asarray(tris, dtype=np.int64), (nu + 1, nv + 1))
+    i, j = np.meshgrid(np.arange(nu), np.arange(nv), indexing="ij")
+    a, b = i * (nv + 1) + j, (i + 1) * (nv + 1) + j
+    c, d = b + 1, a + 1
+    flip = ((i + j) % 2 == 1) if pattern == "alternating" else np.zeros_like(i, bool)
+    t1 = np.where(flip[..., None], np.stack([a, b, d], -1), np.stack([a, b, c], -1))
+    t2 = np.where(flip[..., None], np.stack([b, c, d], -1), np.stack([a, c, d], -1))
+    tris = np.stack([t1, t2], axis=2).reshape(-1, 3)
+    return ClothMesh(uv, tris.astype(np.int64), (nu + 1, nv + 1))
+
+
+def conforming_lines(lo: float, hi: float, n: int, required) -> np.ndarray:
+    """n uniform grid lines over [lo, hi] with the `required` coordinates inserted (clip edges),
+    dropping uniform lines closer than 0.4 spacing to a required one."""
+    base = np.linspace(lo, hi, n + 1)
+    h = (hi - lo) / n
+    req = np.array([r for r in required if lo + 0.2 * h < r < hi - 0.2 * h])
+    keep = [x for x in base if req.size == 0 or np.min(np.abs(req - x)) > 0.4 * h or x in (lo, hi)]
+    return np.unique(np.concatenate([keep, req]))
 
 
 def locate(mesh: ClothMesh, points_uv: np.ndarray, chunk: int = 256):

@@ -223,8 +223,14 @@ def _spring_terms(mesh, warp_angle):
     nu, nv = mesh.shape
     vid = np.arange(nu * nv).reshape(nu, nv)
     uv = mesh.uv
-    hu, hv = uv[vid[1, 0], 0] - uv[vid[0, 0], 0], uv[vid[0, 1], 1] - uv[vid[0, 0], 1]
-    cell = hu * hv
+    us, vs = uv[vid[:, 0], 0], uv[vid[0, :], 1]
+
+    def strip(c):
+        """Width each grid line stands for: half the gaps to its neighbours."""
+        g = np.diff(c)
+        return np.concatenate([[g[0] / 2], (g[:-1] + g[1:]) / 2, [g[-1] / 2]])
+
+    wu, wv = strip(us), strip(vs)
 
     def springs(a, b, share):
         pairs = np.column_stack([a.ravel(), b.ravel()])
@@ -232,23 +238,18 @@ def _spring_terms(mesh, warp_angle):
         meas = lambda x: geo.spring_strain(x, pairs, l0)  # noqa: E731
         return pairs, share.ravel(), meas
 
-    def edge_share(n_across, axis_len):
-        s = np.ones(axis_len) * cell
-        s[0] = s[-1] = 0.5 * cell
-        return s
-
-    # springs along u: (i, j)-(i+1, j), each carries a strip of width hv (half on the boundary)
-    su = np.broadcast_to(edge_share(None, nv)[None, :], (nu - 1, nv))
-    sv = np.broadcast_to(edge_share(None, nu)[:, None], (nu, nv - 1))
-    pu, wu, mu = springs(vid[:-1, :], vid[1:, :], su)
-    pv, wv, mv = springs(vid[:, :-1], vid[:, 1:], sv)
-    d1 = springs(vid[:-1, :-1], vid[1:, 1:], np.full((nu - 1, nv - 1), 0.5 * cell))
-    d2 = springs(vid[1:, :-1], vid[:-1, 1:], np.full((nu - 1, nv - 1), 0.5 * cell))
-    bu = springs(vid[:-2, :], vid[2:, :], np.broadcast_to(edge_share(None, nv)[None, :], (nu - 2, nv)))
-    bv = springs(vid[:, :-2], vid[:, 2:], np.broadcast_to(edge_share(None, nu)[:, None], (nu, nv - 2)))
+    # each spring stands for the area of material it spans times the strip it carries
+    du, dv = np.diff(us), np.diff(vs)
+    pu, wu_, mu = springs(vid[:-1, :], vid[1:, :], du[:, None] * wv[None, :])
+    pv, wv_, mv = springs(vid[:, :-1], vid[:, 1:], wu[:, None] * dv[None, :])
+    cell = du[:, None] * dv[None, :]
+    d1 = springs(vid[:-1, :-1], vid[1:, 1:], 0.5 * cell)
+    d2 = springs(vid[1:, :-1], vid[:-1, 1:], 0.5 * cell)
+    bu = springs(vid[:-2, :], vid[2:, :], 0.5 * (du[:-1] + du[1:])[:, None] * wv[None, :])
+    bv = springs(vid[:, :-2], vid[:, 2:], wu[:, None] * 0.5 * (dv[:-1] + dv[1:])[None, :])
     names_u, names_v = ("stretch_weft", "stretch_warp") if swap else ("stretch_warp", "stretch_weft")
     bend_u, bend_v = ("bend_weft", "bend_warp") if swap else ("bend_warp", "bend_weft")
-    return [Term(names_u, pu, wu, mu), Term(names_v, pv, wv, mv),
+    return [Term(names_u, pu, wu_, mu), Term(names_v, pv, wv_, mv),
             Term("shear", d1[0], d1[1], d1[2]), Term("shear", d2[0], d2[1], d2[2]),
             Term(bend_u, bu[0], bu[1], bu[2]), Term(bend_v, bv[0], bv[1], bv[2])]
 
