@@ -15,32 +15,32 @@ cloth_experiments:
   corner_pull_2: {type: corner_pull, variant: 2, role: validation}
 
 fit:
-  divisions: 12          # fitting grid: (divisions+1)^2 vertices over the sample
+  divisions: 10          # fitting grid: about (divisions+1)^2 vertices over the sample
   max_knots: 3           # control points per stiffness curve (insertion stops there)
   optimizer: ipopt       # CasADi nlpsol plugin
   max_iter: 40
   frames_per_experiment: 0   # 0 = all frames; >0 subsamples evenly (speed)
   posterior:
     walkers: 32
-    steps: 1200
-    burn: 400
+    steps: 800
+    burn: 300
 
 specimens:
   gray-interlock:
     kind: cloth
     world:
       truth: gray-interlock   # a shipped Wang et al. 2011 table, or a path to any table .json
-      divisions: 24
+      divisions: 20
       seed: 11
       noise: {position_m: 3.0e-4, force_rel: 0.01, force_offset_N: 0.005}
-      protocol: {max_force_N: 1.5, cycles: 3, frames_per_ramp: 6}
+      protocol: {max_force_N: 1.5, cycles: 3, frames_per_ramp: 4}
       effects: []
   synthetic-stvk:
     kind: cloth
     world:
       truth: {synthetic: stvk_nonlinear}
-      divisions: 24
+      divisions: 20
       seed: 12
       noise: {position_m: 3.0e-4, force_rel: 0.01, force_offset_N: 0.005}
-      protocol: {max_force_N: 1.5, cycles: 3, frames_per_ramp: 6}
+      protocol: {max_force_N: 1.5, cycles: 3, frames_per_ramp: 4}
       effects: []

@@ -368,9 +368,9 @@ def references(model_name, problem, chain_q, q_slices, exps_by_curve):
             return sum(rows[k] @ vals[k] for k in rows)
         samples = np.exp(chain_q)
         def per_sample(rows):
-            out = 0.0
-            for k in rows:
-                out = out + samples[:, q_slices[k]] @ rows[k]
+            out = np.zeros(len(samples))
+            for k in rows:       # curves outside the posterior (not fitted) stay at their values
+                out = out + (samples[:, q_slices[k]] @ rows[k] if k in q_slices else rows[k] @ problem.values[k])
             return out
         ks = per_sample(rows_at)
         ref[c] = {"value": float(K(rows_at, problem.values)), "units": units, "at": at,

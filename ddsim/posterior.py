@@ -59,7 +59,7 @@ def linearize(problem, jac_curves=None):
             # driven-clip displacement (for force-displacement bands) and its Jacobian
             disp, ddisp = clip_displacement(e, x, dx)
             frames.append({"exp": ei, "frame": f, "r": r.ravel(), "G": G.reshape(-1, G.shape[-1]),
-                           "U": U.reshape(-1, ncord), "T": T, "disp": disp, "ddisp": ddisp})
+                           "U": U.reshape(r.size, ncord), "T": T, "disp": disp, "ddisp": ddisp})
     return frames, cords_all
 
 

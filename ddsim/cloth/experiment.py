@@ -64,10 +64,16 @@ def fitting_mesh(bundle, divisions: int) -> ClothMesh:
         uv = bundle.rest_uv[c.vertices]
         ext = np.ptp(uv, axis=0)
         a = int(np.argmin(ext / size))            # the clip's depth direction (across its edge)
-        inner = uv[:, a].max() if uv[:, a].mean() < 0.5 * (lo[a] + hi[a]) else uv[:, a].min()
-        req[a].append(inner)
+        req[a].append(_clip_edge(bundle, c, a, uv[:, a].mean() < 0.5 * (lo[a] + hi[a])))
     lines = [conforming_lines(lo[k], hi[k], int(n[k]), req[k]) for k in (0, 1)]
     return grid_mesh(0, 0, 0, 0, us=lines[0], vs=lines[1])
+
+
+def _clip_edge(bundle, clip, a, near):
+    """Inner edge of a bar clip along axis a: its last clamped vertex (the rest mesh is what was
+    clamped; a coarser grid line placed there clamps the same strip)."""
+    inside = bundle.rest_uv[clip.vertices, a]
+    return inside.max() if near else inside.min()
 
 
 def _clip_vertices(mesh, bundle, clip, spacing):

@@ -43,9 +43,10 @@ _EYE = np.eye(3)
 _PAIRS = [(0, 1), (0, 2), (1, 2)]
 
 
-def numeric_derivs(psi, e: np.ndarray, h: float = FD_STEP):
+def numeric_derivs(psi, e: np.ndarray, h: float = FD_STEP, extra=None):
     """psi(e), d psi / de (n, 3), d2 psi / de2 (n, 3, 3) by central differences (19 evaluations
-    per row, one vectorized call). The world is defined by its energy; derivatives to ~1e-8."""
+    per row, one vectorized call psi(e19, extra19), `extra` per-row data passed along).
+    The world is defined by its energy; derivatives to ~1e-8."""
     n = len(e)
     pts = [e]
     for i in range(3):
@@ -53,7 +54,11 @@ def numeric_derivs(psi, e: np.ndarray, h: float = FD_STEP):
     for i, j in _PAIRS:
         a, b = h * _EYE[i], h * _EYE[j]
         pts += [e + a + b, e + a - b, e - a + b, e - a - b]
-    f = psi(np.concatenate(pts)).reshape(len(pts), n)
+    if extra is None:
+        f = psi(np.concatenate(pts))
+    else:
+        f = psi(np.concatenate(pts), np.concatenate([extra] * len(pts)))
+    f = f.reshape(len(pts), n)
     f0 = f[0]
     grad = np.empty((n, 3))
     hess = np.empty((n, 3, 3))
@@ -115,7 +120,7 @@ class PL:
 W_MAX = 7.0 / 6.0                # principal stretch of rows 1..5
 SIGMA_MAX = (W_MAX ** 2 - 1) / 2 # the Green strain where s = clamp(6 (w - 1), 0, 1) reaches 1
 EPS_ISO = 0.01                   # eigenvalue gap of C below which the angle dependence fades
-EPS_CONE = 1e-4                  # rounds the cone of the largest eigenvalue of G at isotropy
+EPS_CONE = 1e-3                  # rounds the cone of the largest eigenvalue of G at isotropy
 SHEAR_FLOOR = 0.5                # t_s never drops below this fraction of row 0's (see WangMaterial)
 
 
@@ -231,26 +236,33 @@ class WangMaterial:
         self.mean_row = self.spline.integrate(-np.pi / 2, np.pi / 2) / np.pi
         self.floor = np.array([0.0, 0.0, 0.0, SHEAR_FLOOR * max(self.stretching[0, 3], 0.0)])
 
-    def t_along_ray(self, e: np.ndarray) -> np.ndarray:
-        """int_0^1 tau t(tau G) d tau (n, 4) for the strains e."""
+    def directions(self, e: np.ndarray) -> np.ndarray:
+        """The angle-interpolated rows t1 (n, 4) at the principal direction of each strain,
+        faded into their mean over angles near isotropy."""
+        guu, gvv, gam = e[:, 0], e[:, 1], e[:, 2]
+        theta = 0.5 * np.arctan2(gam, guu - gvv)                  # max principal direction, from u
+        gap2 = (guu - gvv) ** 2 + gam ** 2                       # (eigenvalue gap of C / 2)^2
+        mu = (4 * gap2 / (4 * gap2 + EPS_ISO ** 2))[:, None]
+        return mu * self.spline(theta) + (1 - mu) * self.mean_row
+
+    def t_along_ray(self, e: np.ndarray, rows=None) -> np.ndarray:
+        """int_0^1 tau t(tau G) d tau (n, 4) for the strains e, with the angle rows frozen at
+        `rows` (the directions of another configuration) or taken from e itself."""
         guu, gvv, gam = e[:, 0], e[:, 1], e[:, 2]
         dev = np.sqrt(0.25 * (guu - gvv) ** 2 + 0.25 * gam ** 2)   # half the eigenvalue gap of G
         g1 = 0.5 * (guu + gvv) + np.sqrt(dev ** 2 + EPS_CONE ** 2) - EPS_CONE
-        theta = 0.5 * np.arctan2(gam, guu - gvv)                  # max principal direction, from u
-        gap = 4 * dev                                             # eigenvalue gap of C
-        mu = (gap ** 2 / (gap ** 2 + EPS_ISO ** 2))[:, None]
-        rows = mu * self.spline(theta) + (1 - mu) * self.mean_row
+        rows = self.directions(e) if rows is None else rows
         c0 = self.floor
         return c0 / 2 + ray_mean(g1, self.stretching[0] - c0, rows - c0)
 
-    def psi(self, e: np.ndarray) -> np.ndarray:
-        k = 4.0 * self.t_along_ray(e)
+    def psi(self, e: np.ndarray, rows=None) -> np.ndarray:
+        k = 4.0 * self.t_along_ray(e, rows)
         guu, gvv, guv = e[:, 0], e[:, 1], 0.5 * e[:, 2]
         return (0.5 * k[:, 0] * guu ** 2 + k[:, 1] * guu * gvv + 0.5 * k[:, 2] * gvv ** 2
                 + k[:, 3] * guv ** 2)
 
-    def membrane(self, e):
-        return numeric_derivs(self.psi, e)
+    def membrane(self, e, frozen=None):
+        return numeric_derivs(self.psi, e, extra=frozen)
 
     def hinge(self, alpha, kappa):
         """Psi, Psi', Psi'' of the secant bending energy: the moment is ARCSim's ke(kappa) theta
@@ -296,7 +308,10 @@ class StvkMaterial:
     def psi(self, e):
         return sum(self.curves[c].derivs(e[:, i])[0] for i, c in enumerate(("warp", "weft", "shear")))
 
-    def membrane(self, e):
+    def directions(self, e):
+        return None                       # no direction dependence: nothing to freeze
+
+    def membrane(self, e, frozen=None):
         n = len(e)
         psi, grad, hess = np.zeros(n), np.empty((n, 3)), np.zeros((n, 3, 3))
         for i, c in enumerate(("warp", "weft", "shear")):

@@ -23,6 +23,7 @@ G_ABS = 9.81
 TABLE_SAG = 2e-5                # m, penetration of a vertex resting on the table under its own weight
 RTOL = 1e-8                     # gradient tolerance (N) relative to the frame's total load (N)
 MAX_ITER = 60
+MAX_OUTER = 100                 # updates of the frozen strain directions per load step
 INITIAL_INC = 1.0
 MAX_STEP = 0.01                 # m, cap on one Newton step
 MIN_LOAD_STEP = 1.0 / 1024      # continuation gives up below this fraction of a frame's load step
@@ -112,14 +113,21 @@ class WorldMesh:
 
 # --- energies (per element: value, gradient, Hessian w.r.t. the element's vertices) -----
 
-def membrane_terms(mesh: WorldMesh, material, x: np.ndarray):
-    """Continuum membrane energy A psi(G) per triangle, chain rule through e = (G_uu, G_vv, 2 G_uv)."""
+def strains(mesh: WorldMesh, x: np.ndarray) -> np.ndarray:
+    """e = (G_uu, G_vv, 2 G_uv) per triangle."""
+    return np.column_stack([green_diag(x, mesh.tris, mesh.beta, 0)[0], green_diag(x, mesh.tris, mesh.beta, 1)[0],
+                            green_shear(x, mesh.tris, mesh.beta)[0]])
+
+
+def membrane_terms(mesh: WorldMesh, material, x: np.ndarray, frozen=None):
+    """Continuum membrane energy A psi(G) per triangle, chain rule through e = (G_uu, G_vv, 2 G_uv);
+    `frozen`: per-element direction data held fixed while differentiating (materials.WangMaterial)."""
     parts = [green_diag(x, mesh.tris, mesh.beta, 0), green_diag(x, mesh.tris, mesh.beta, 1),
              green_shear(x, mesh.tris, mesh.beta)]
     e = np.column_stack([p[0] for p in parts])
     J = np.stack([p[1] for p in parts], axis=1)                   # (F, 3, 9)
     Hs = np.stack([p[2] for p in parts], axis=1)                  # (F, 3, 9, 9)
-    psi, dpsi, d2psi = material.membrane(e)
+    psi, dpsi, d2psi = material.membrane(e, frozen)
     A = mesh.area
     energy = float(A @ psi)
     grad = A[:, None] * np.einsum("fi,fik->fk", dpsi, J)
@@ -343,14 +351,14 @@ class Solver:
 
     # -- the total energy ------------------------------------------------------------------
 
-    def energy(self, ref: State, load: Load, d: np.ndarray):
+    def energy(self, ref: State, load: Load, d: np.ndarray, frozen=None):
         """E, gradient and sparse Hessian at ref + d. Linear terms (gravity, cords) are taken
         relative to ref so that small energy differences survive roundoff near convergence."""
         scene, mesh = self.scene, self.scene.mesh
         disp = self.expand(d)
         x = ref.x + disp
         n = self.n
-        Em, gm, Hm = membrane_terms(mesh, scene.material, x)
+        Em, gm, Hm = membrane_terms(mesh, scene.material, x, frozen)
         Eb, gb, Hb = bending_terms(mesh, scene.material, x)
         g = np.zeros(n)
         data = []
@@ -402,17 +410,14 @@ class Solver:
 
     # -- equilibrium ------------------------------------------------------------------------
 
-    def equilibrium(self, state: State, load_from: Load, load_to: Load, label: str) -> State | None:
-        """Newton from the warm start; None if it does not converge.
+    def newton(self, ref: State, load: Load, frozen, tol: float, label: str):
+        """Reduced increment d of the equilibrium from ref under load, or None.
 
-        Converged means: some evaluated configuration has max |gradient| < RTOL * force scale.
-        The check runs on every evaluation, line-search trials included, because near the
-        solution a full Newton step can lower E by less than E's roundoff and be rejected."""
-        ref = self.reference(state, load_from, load_to)
-        tol = RTOL * self.force_scale(load_to)
-
+        Converged means: some evaluated configuration has max |gradient| < tol. The check runs
+        on every evaluation, line-search trials included, because near the solution a full
+        Newton step can lower E by less than E's roundoff and be rejected."""
         def fun(d):
-            E, g, parts = self.energy(ref, load_to, d)
+            E, g, parts = self.energy(ref, load, d, frozen)
             if g.size == 0 or np.abs(g).max() < tol:
                 raise _Converged(d)
             H = self.hessian(parts)
@@ -422,16 +427,41 @@ class Solver:
 
         try:
             newton(fun, np.zeros(self.n), tol=0.0, max_iter=MAX_ITER, max_step=MAX_STEP, label=label)
-            return None                         # max_iter without reaching tol
         except SolveError:
-            return None
+            pass
         except _Converged as done:
-            d = done.d
-        x = ref.x + self.expand(d)
+            return done.d
+        return None
+
+    def advance(self, ref: State, d: np.ndarray) -> State:
         t = ref.t.copy()
         for c in self.free_c:
             t[c] += self.clip_disp(d, c)
-        return State(x, t)
+        return State(ref.x + self.expand(d), t)
+
+    def equilibrium(self, state: State, load_from: Load, load_to: Load, label: str) -> State | None:
+        """Equilibrium under load_to from the warm start, or None if Newton does not converge.
+
+        A material whose stiffness depends on the principal strain direction (the Wang tables)
+        is differentiated with those directions held fixed (as ARCSim holds its whole stiffness);
+        the directions are then updated from the solution until they are consistent with it:
+        the frame is done when the gradient with the directions of the frame itself is < tol."""
+        mesh, material = self.scene.mesh, self.scene.material
+        ref = self.reference(state, load_from, load_to)
+        tol = RTOL * self.force_scale(load_to)
+        frozen = material.directions(strains(mesh, ref.x))
+        for _ in range(MAX_OUTER):
+            d = self.newton(ref, load_to, frozen, tol, label)
+            if d is None:
+                return None
+            ref = self.advance(ref, d)
+            if frozen is None:
+                return ref
+            frozen = material.directions(strains(mesh, ref.x))
+            g = self.energy(ref, load_to, np.zeros(self.n), frozen)[1]
+            if g.size == 0 or np.abs(g).max() < tol:
+                return ref
+        return None
 
     def step(self, state: State, load_from: Load, load_to: Load, label: str) -> State:
         """Equilibrium under load_to, subdividing the load step while Newton fails (continuation)."""

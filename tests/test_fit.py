@@ -1,0 +1,77 @@
+"""The cloth fit on virtual-rig data (a finer, jittered world mesh; the fitter never sees the truth):
+in-family recovery on noise-free data, the credible band on noisy data, and posterior coverage."""
+import json
+
+import numpy as np
+import pytest
+
+from ddsim.cloth.probes import probe
+from ddsim.fit import model_from_fit, run
+from ddsim.io import read_fit, read_posterior
+from rig.virtual import capture, truth_curves
+
+STRETCH = {"stretch_warp": {"type": "stretch", "direction": "warp", "role": "fit"},
+           "stretch_weft": {"type": "stretch", "direction": "weft", "role": "fit"}}
+
+
+def world(truth, seed, noise=True, divisions=10, cycles=1, frames=4):
+    n = {"position_m": 3e-4, "force_rel": 0.01, "force_offset_N": 0.005} if noise else \
+        {"position_m": 0.0, "force_rel": 0.0, "force_offset_N": 0.0}
+    return {"truth": truth, "divisions": divisions, "seed": seed, "noise": n,
+            "protocol": {"max_force_N": 1.5, "cycles": cycles, "frames_per_ramp": frames}, "effects": []}
+
+
+def capture_all(tmp, w, experiments=STRETCH):
+    paths = []
+    for name, e in experiments.items():
+        out = tmp / name
+        capture({"name": "spec", "kind": "cloth", "world": w, "experiment": {"name": name, **e}}, out, progress=False)
+        paths.append(str(out))
+    return paths
+
+
+def fit(tmp, paths, model="stvk", **cfg):
+    c = {"divisions": 6, "max_knots": 3, "max_iter": 30, "seed": 5,
+         "posterior": {"walkers": 24, "steps": 400, "burn": 150}, **cfg}
+    out, post = tmp / f"{model}.json", tmp / f"{model}.npz"
+    run(paths, model, c, out, post, tmp / "plots")
+    return read_fit(out), read_posterior(post)
+
+
+def fitted_K(fitdoc, curve, strain):
+    from ddsim.cloth.curves import StiffnessCurve
+    p = fitdoc["parameters"]
+    curves = {c: StiffnessCurve(p[c]["knots"]) for c in p}
+    values = {c: np.asarray(p[c]["values"]) for c in p}
+    return probe(fitdoc["model"], curves, values, curve, strain)
+
+
+@pytest.mark.slow
+def test_noise_free_in_family_curve_recovered_within_5_percent(tmp_path):
+    w = world({"synthetic": "stvk_nonlinear"}, seed=21, noise=False, divisions=12, frames=5)
+    doc, _ = fit(tmp_path, capture_all(tmp_path, w), max_knots=3)
+    truth = truth_curves(w)
+    for curve in ("stretch_warp", "stretch_weft"):
+        top = 2 * doc["reference"][curve]["at"]           # the reference is half the measured range
+        for s in np.linspace(0.15, 0.95, 5) * top:
+            k, t = fitted_K(doc, curve, s), float(truth[curve](np.array([s]))[0])
+            print(f"{curve} G={s:.4f}: fitted {k:.1f} truth {t:.1f} N/m")
+            assert abs(k - t) <= 0.05 * t
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="known defect (issue 2 open): position noise biases the weft "
+                   "stiffness by ~1.5% and the 90% interval is too narrow to cover it")
+def test_noisy_fit_truth_inside_credible_band(tmp_path):
+    w = world({"synthetic": "stvk_linear"}, seed=4)
+    doc, post = fit(tmp_path, capture_all(tmp_path, w), max_knots=1)
+    truth = truth_curves(w)
+    for curve in ("stretch_warp", "stretch_weft"):
+        ref = doc["reference"][curve]
+        t = float(truth[curve](np.array([ref["at"]]))[0])
+        j = post["names"].index(f"log_{curve}_0")
+        k = np.exp(post["samples"][:, j])                 # one control point: K = k
+        lo, hi = np.percentile(k, [0.5, 99.5])
+        print(f"{curve}: truth {t:.2f}, fit {ref['value']:.2f}, 90% {ref['ci90']}, 99% [{lo:.2f}, {hi:.2f}]")
+        assert lo <= t <= hi
+        assert ref["ci90"][0] < ref["ci90"][1]
