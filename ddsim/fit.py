@@ -60,6 +60,7 @@ class Problem:
             model = e.scene.model.with_curves(self.curves, vals)
             sigma = max(e.noise.get("position_m", 0.0), POSITION_FLOOR)
             x_prev = bc_prev = None
+            R, Jf = [], []
             for f in range(e.n_frames):
                 bc = e.frames[f]
                 x0 = self.cache.get((e.name, f))
@@ -68,14 +69,28 @@ class Problem:
                 x, info = e.scene.solve(bc, x0, model, label=f"{e.name} frame {f}")
                 self.cache[(e.name, f)] = x
                 x_prev, bc_prev = x, bc
-                sw = np.sqrt(e.weight[f])[:, None] / sigma
-                rs.append((e.residual(f, x) * sw).ravel())
+                R.append(e.residual(f, x))
                 if jacobian:
-                    Js.append(self._frame_jacobian(e, model, bc, x, vals) * sw[..., None])
+                    Jf.append(self._frame_jacobian(e, model, bc, x, vals))
+            R = np.asarray(R)
+            W = e.weight / sigma ** 2
+            if e.translation_invariant:
+                # variable projection: the best translation for these parameters, in closed form
+                m = np.einsum("fp,fpd->d", W, R) / W.sum()
+                e.offset = e.offset - m
+                R = np.where(e.weight[..., None] > 0, R - m, 0.0)
+                if jacobian:
+                    Jf = np.asarray(Jf)
+                    mJ = np.einsum("fp,fpdq->dq", W, Jf) / W.sum()
+                    Jf = np.where(e.weight[..., None, None] > 0, Jf - mJ, 0.0)
+            sw = np.sqrt(W)[..., None]
+            rs.append((R * sw).ravel())
+            if jacobian:
+                Js.append((np.asarray(Jf) * sw[..., None]).reshape(-1, np.asarray(Jf).shape[-1]))
         r = np.concatenate(rs)
         if not jacobian:
             return r, None
-        return r, np.concatenate([J.reshape(-1, J.shape[-1]) for J in Js])
+        return r, np.concatenate(Js)
 
     def _frame_jacobian(self, e, model, bc, x, vals, return_dx=False):
         cols = model.basis_gradients(x, curves=self.free)
@@ -407,10 +422,12 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
     values = {c: np.asarray(result["parameters"][c]["values"]) for c in CURVES}
     fitted = [c for (stage, free, _), s in zip(STAGES, result["stages"]) if not s.get("skipped") for c in free]
     prob = Problem(exps, curves, values, tuple(fitted))
-    frames, cords = linearize(prob)
+    frames, cords, shifted = linearize(prob)
     noise = {k: max(float(b.noise.get(k, 0.0)) for b in fitb) for k in ("position_m", "force_rel", "force_offset_N")}
-    q_fit = prob.pack()
-    lb, ub = _bounds(prob, q_fit, np.inf)
+    nq_model = len(prob.pack())
+    q_fit = np.concatenate([prob.pack(), np.zeros(3 * len(shifted))])   # + translations (m)
+    lb, ub = _bounds(prob, prob.pack(), np.inf)
+    lb, ub = np.concatenate([lb, np.full(3 * len(shifted), -0.01)]), np.concatenate([ub, np.full(3 * len(shifted), 0.01)])
     sig0 = []
     for ei in range(len(exps)):
         r = np.concatenate([fr["r"] for fr in frames if fr["exp"] == ei])
@@ -430,13 +447,14 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
         for c in free:
             if sel and c in prob.free:
                 by_curve[c] = Problem(sel, curves, values, (c,), prob.cache)
-    ref, bands = references(model_name, prob, chain[:, :post.nq], slices, by_curve)
+    ref, bands = references(model_name, prob, chain[:, :nq_model], slices, by_curve)
     # errors on the fitting experiments at the fit
     errors = {}
     for e in exps:
         model = e.scene.model.with_curves(curves, values)
         errors[e.name], _ = experiment_errors(e, model, prob.cache)
     names = ([f"log_{c}_{j}" for c in prob.free for j in range(curves[c].n)]
+             + [f"offset_{n}_{a}" for n in shifted for a in "xyz"]
              + [f"log_sigma_{e.name}" for e in exps] + [f"bias_{exps[ei].name}_{k}_{c}" for ei, k, c in cords][:post.nb])
     result.update({"specimen": specimen, "reference": ref, "errors": errors,
                    "posterior": {"method": "emcee on the forward model linearized at the fit",
@@ -444,7 +462,8 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
                                  "sigma_fit_m": {e.name: s for e, s in zip(exps, sig0)}},
                    "noise": noise})
     plots.stiffness_curves(os.path.join(plots_dir, f"{model_name}_stiffness.png"), model_name, bands)
-    _band_plots(plots_dir, model_name, exps, frames, chain[:, :post.nq], q_fit)
+    _band_plots(plots_dir, model_name, exps, frames, chain[:, :nq_model], q_fit[:nq_model])
+    result["offsets_m"] = {e.name: e.offset.tolist() for e in exps if e.translation_invariant}
     write_posterior(posterior_out, chain, names, logp)
     write_fit(out, result)
     log(f"{model_name}: done in {result['fit_seconds']:.1f} s fit + {time.time() - t_post:.1f} s posterior")

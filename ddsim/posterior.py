@@ -27,6 +27,7 @@ def linearize(problem, jac_curves=None):
             for c in range(len(e.cords[k])):
                 cords_all.append((ei, k, c))
     ncord = len(cords_all)
+    inv = [ei for ei, e in enumerate(problem.experiments) if e.translation_invariant]
     for ei, e in enumerate(problem.experiments):
         model = e.scene.model.with_curves(problem.curves, vals)
         x_prev = bc_prev = None
@@ -42,6 +43,12 @@ def linearize(problem, jac_curves=None):
             r = e.residual(f, x)[mask]
             Gfull, dx = problem._frame_jacobian(e, model, bc, x, vals, return_dx=True)
             G = Gfull[mask]
+            # the translation of a translation-invariant experiment (see Experiment.offset)
+            off = np.zeros(G.shape[:2] + (3 * len(inv),))
+            if ei in inv:
+                j = inv.index(ei)
+                off[:, :, 3 * j:3 * j + 3] = np.eye(3)[None]
+            G = np.concatenate([G, off], axis=-1)
             # sensitivity of the observations to each cord's tension (along its direction)
             U = np.zeros(r.shape + (ncord,))
             T = np.zeros(ncord)
@@ -60,7 +67,7 @@ def linearize(problem, jac_curves=None):
             disp, ddisp = clip_displacement(e, x, dx)
             frames.append({"exp": ei, "frame": f, "r": r.ravel(), "G": G.reshape(-1, G.shape[-1]),
                            "U": U.reshape(r.size, ncord), "T": T, "disp": disp, "ddisp": ddisp})
-    return frames, cords_all
+    return frames, cords_all, [problem.experiments[i].name for i in inv]
 
 
 def clip_displacement(e, x, dx):

@@ -60,8 +60,6 @@ def test_noise_free_in_family_curve_recovered_within_5_percent(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known defect (issue 2 open): position noise biases the weft "
-                   "stiffness by ~1.5% and the 90% interval is too narrow to cover it")
 def test_noisy_fit_truth_inside_credible_band(tmp_path):
     w = world({"synthetic": "stvk_linear"}, seed=4)
     doc, post = fit(tmp_path, capture_all(tmp_path, w), max_knots=1)

@@ -27,6 +27,11 @@ class Experiment:
     cords: dict                        # clip index -> list of (tension (T,), direction (T, 3))
     noise: dict
     frame_ids: np.ndarray = field(default=None)
+    # A sample held by one static clip and pulled by forces (no supports) is translation
+    # invariant: an error in the measured clip position only translates it. The fit estimates
+    # that translation (`offset`) with the parameters instead of trusting the measured pose.
+    translation_invariant: bool = False
+    offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     @property
     def n_frames(self):
@@ -34,7 +39,7 @@ class Experiment:
 
     def predict(self, x):
         """Observed quantity predicted from fitting-mesh positions x (V, 3)."""
-        p = self.S @ x
+        p = self.S @ x + self.offset
         if self.proj is not None:
             o, A = self.proj
             p = (p - o) @ A.T
@@ -94,6 +99,20 @@ def _clip_vertices(mesh, bundle, clip, spacing):
     return ids
 
 
+def static_pose(poses, position_noise):
+    """A clip that is held still is measured with noise in every frame: pinning the sample to each
+    noisy pose biases the fit (a per-frame error in a boundary condition is not averaged out by the
+    least-squares fit). When the measured translations scatter no more than the noise allows, the clip
+    is static and its mean pose (noise reduced by sqrt(T)) is used in every frame."""
+    t = poses[:, :3, 3]
+    rot_spread = np.abs(poses[:, :3, :3] - poses[0, :3, :3]).max()
+    if position_noise <= 0 or rot_spread > 1e-3 or np.ptp(t, axis=0).max() > 8 * position_noise:
+        return poses
+    mean = poses[0].copy()
+    mean[:3, 3] = t.mean(0)
+    return np.repeat(mean[None], len(poses), axis=0)
+
+
 def build_experiment(bundle, model_factory, divisions: int, frame_step: int = 1) -> Experiment:
     """Map a bundle onto a fitting mesh; model_factory(mesh, warp_angle) builds the cloth model."""
     mesh = fitting_mesh(bundle, divisions)
@@ -125,11 +144,13 @@ def build_experiment(bundle, model_factory, divisions: int, frame_step: int = 1)
     cords = {}
     for cord in bundle.cords:
         cords.setdefault(names.index(cord.clip), []).append((cord.tension_N[fids], cord.direction[fids]))
+    poses = [static_pose(c.poses, bundle.noise.get("position_m", 0.0)) if not clips[k].driven else c.poses
+             for k, c in enumerate(bundle.clips)]
     frames = []
     for n, f in enumerate(fids):
         forces = [sum(t[n] * d[n] for t, d in cords.get(k, [])) if k in cords else np.zeros(3)
                   for k in range(len(clips))]
-        frames.append(FrameBC([c.poses[f] for c in bundle.clips], forces, np.asarray(bundle.gravity, float)))
+        frames.append(FrameBC([p[f] for p in poses], forces, np.asarray(bundle.gravity, float)))
 
     if bundle.tracked is not None:
         pts, obs = bundle.rest_uv, bundle.tracked.positions[fids]
@@ -144,9 +165,12 @@ def build_experiment(bundle, model_factory, divisions: int, frame_step: int = 1)
     S = interpolation_matrix(mesh, pts)
     exp = bundle.experiment
     labels = [bundle.frame_labels[f] for f in fids] if bundle.frame_labels else [""] * len(fids)
+    fixed = [k for k, c in enumerate(clips) if not c.driven]
+    invariant = (len(fixed) == 1 and not supports and proj is None
+                 and all(np.array_equal(p[0], p[-1]) for k, p in enumerate(poses) if k in fixed))
     return Experiment(exp["name"], exp.get("type", ""), exp.get("role", "fit"), exp.get("direction"),
                       scene, frames, S, obs, wt, proj, bundle.time_s[fids], labels, cords,
-                      dict(bundle.noise), fids)
+                      dict(bundle.noise), fids, invariant)
 
 
 def initial_positions(exp: Experiment, f: int, previous=None, previous_bc=None):
