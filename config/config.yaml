@@ -19,7 +19,7 @@ fit:
   max_knots: 3           # control points per stiffness curve (insertion stops there)
   optimizer: ipopt       # CasADi nlpsol plugin
   max_iter: 40
-  frames_per_experiment: 0   # 0 = all frames; >0 subsamples evenly (speed)
+  frames_per_experiment: 9   # the fit uses this many frames per experiment, evenly spaced (0 = all)
   posterior:
     walkers: 32
     steps: 800

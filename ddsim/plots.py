@@ -48,7 +48,8 @@ def force_displacement(path, title, series):
     for s in series:
         if s.get("band") is not None:
             ax.fill_betweenx(s["force_N"], s["band"][0], s["band"][1], alpha=0.25, color=s.get("color"))
-        ax.plot(s["disp_mm"], s["force_N"], s.get("style", "-"), label=s["label"], color=s.get("color"), ms=3)
+        kw = {"color": s["color"]} if s.get("color") else {}
+        ax.plot(s["disp_mm"], s["force_N"], s.get("style", "-"), label=s["label"], ms=3, **kw)
     ax.set_xlabel("clip displacement (mm)")
     ax.set_ylabel("cord force (N)")
     ax.set_title(title, fontsize=10)

@@ -73,3 +73,25 @@ def test_noisy_fit_truth_inside_credible_band(tmp_path):
         print(f"{curve}: truth {t:.2f}, fit {ref['value']:.2f}, 90% {ref['ci90']}, 99% [{lo:.2f}, {hi:.2f}]")
         assert lo <= t <= hi
         assert ref["ci90"][0] < ref["ci90"][1]
+
+
+@pytest.mark.slow
+def test_posterior_coverage_over_20_seeded_datasets(tmp_path):
+    """In-family truth (linear St.VK on the world's finer jittered mesh), 20 seeded noisy datasets:
+    the 90% credible interval of each fitted stiffness at its reference strain contains the truth
+    at least 15 times. Small specimens (stretch stage only); bench/bench_coverage.py runs all stages."""
+    hits = {"stretch_warp": 0, "stretch_weft": 0}
+    for seed in range(20):
+        d = tmp_path / f"s{seed}"
+        w = world({"synthetic": "stvk_linear", "warp": 250.0 + 10 * seed, "weft": 150.0 + 5 * seed},
+                  seed=1000 + seed, divisions=8, frames=3)
+        doc, _ = fit(d, capture_all(d, w), max_knots=1, divisions=5, seed=seed,
+                     posterior={"walkers": 20, "steps": 300, "burn": 100})
+        truth = truth_curves(w)
+        for c in hits:
+            r = doc["reference"][c]
+            t = float(truth[c](np.array([r["at"]]))[0])
+            hits[c] += r["ci90"][0] <= t <= r["ci90"][1]
+            print(f"seed {seed} {c}: truth {t:.1f} fit {r['value']:.1f} 90% [{r['ci90'][0]:.1f}, {r['ci90'][1]:.1f}]")
+    print("coverage:", hits)
+    assert all(h >= 15 for h in hits.values()), hits
