@@ -110,20 +110,20 @@ def dihedral_angle(x, hinges):
 
 
 def dihedral(x, hinges, h: float | None = None):
-    """theta, grad (n, 12) and Hessian (n, 12, 12); the Hessian by central differences of the
+    """theta, grad (n, 12) and Hessian (n, 12, 12); the Hessian by forward differences of the
     analytic gradient (step h, relative to the edge length), symmetrized."""
     theta, grad = dihedral_angle(x, hinges)
     n = len(hinges)
     le = np.linalg.norm(x[hinges[:, 1]] - x[hinges[:, 0]], axis=1)
-    step = (h if h is not None else 1e-6) * le
+    step = (h if h is not None else 1e-7) * le
     loc = x[hinges].reshape(n, 12)
-    # all 24 perturbed copies of every hinge in one vectorized call
-    pert = np.repeat(loc[None, None], 2, axis=1).repeat(12, axis=0)       # (12, 2, n, 12)
+    # the 12 perturbed copies of every hinge in one vectorized call (forward differences of the
+    # analytic gradient: error ~ h, far below what Newton's convergence needs)
+    pert = np.repeat(loc[None], 12, axis=0)                     # (12, n, 12)
     m = np.arange(12)
-    pert[m, 0, :, m] += step
-    pert[m, 1, :, m] -= step
+    pert[m, :, m] += step
     pts = pert.reshape(-1, 3)
-    g = dihedral_angle(pts, np.arange(len(pts)).reshape(-1, 4))[1].reshape(12, 2, n, 12)
-    hess = ((g[:, 0] - g[:, 1]) / (2 * step[None, :, None])).transpose(1, 0, 2)
+    g = dihedral_angle(pts, np.arange(len(pts)).reshape(-1, 4))[1].reshape(12, n, 12)
+    hess = ((g - grad[None]) / step[None, :, None]).transpose(1, 0, 2)
     hess = 0.5 * (hess + hess.transpose(0, 2, 1))
     return theta, grad, hess
