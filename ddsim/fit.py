@@ -104,20 +104,32 @@ class Problem:
         return (dp, dx) if return_dx else dp
 
 
+class BudgetExceeded(RuntimeError):
+    pass
+
+
 class _Memo:
-    """One simulation per parameter vector, shared by IPOPT's f, gradient and Hessian calls."""
-    def __init__(self, problem):
+    """One simulation per parameter vector, shared by IPOPT's f, gradient and Hessian calls; keeps
+    the best point seen and stops the optimizer when the simulation budget is spent."""
+    def __init__(self, problem, budget=None):
         self.p, self.key, self.r, self.J = problem, None, None, None
+        self.budget, self.used = budget, 0
+        self.best = (np.inf, None)
 
     def get(self, q, jac):
         k = q.tobytes()
         if k != self.key or (jac and self.J is None):
+            if self.budget is not None and self.used >= self.budget:
+                raise BudgetExceeded(f"simulation budget of {self.budget} spent")
+            self.used += 1
             try:
                 r, J = self.p.evaluate(q, jacobian=jac)
             except SolveError as err:
                 log(f"simulation failed at q={np.round(q, 3)}: {err}")
                 r, J = None, None
             self.key, self.r, self.J = k, r, J
+            if r is not None and float(r @ r) < self.best[0]:
+                self.best = (float(r @ r), q.copy())
         return self.r, self.J
 
 
@@ -181,12 +193,13 @@ def _bounds(problem, q0, span):
     return np.maximum(lo, q0 - span), np.minimum(hi, q0 + span)
 
 
-def optimize(problem: Problem, max_iter=40, span=np.log(20.0), recentre=3):
-    """Minimize 1/2 |r(q)|^2 over log control-point values with IPOPT (CasADi nlpsol)."""
+def optimize(problem: Problem, max_iter=40, span=np.log(20.0), recentre=3, budget=150):
+    """Minimize 1/2 |r(q)|^2 over log control-point values with IPOPT (CasADi nlpsol), within
+    `budget` simulations (then the best point seen is kept)."""
     for _ in range(recentre):
         q0 = problem.pack()
         lb, ub = _bounds(problem, q0, span)
-        qs, cost, st = _ipopt(problem, q0, lb, ub, max_iter)
+        qs, cost, st = _ipopt(problem, q0, lb, ub, max_iter, budget)
         at_bound = np.any((np.isclose(qs, lb, atol=1e-3) & (lb > q0 - span - 1e-9) & (lb > -np.inf))
                           | np.isclose(qs, ub, atol=1e-3))
         if not at_bound:
@@ -194,9 +207,9 @@ def optimize(problem: Problem, max_iter=40, span=np.log(20.0), recentre=3):
     return qs, cost, st
 
 
-def _ipopt(problem, q0, lb, ub, max_iter):
+def _ipopt(problem, q0, lb, ub, max_iter, budget=None):
     n = len(q0)
-    memo = _Memo(problem)
+    memo = _Memo(problem, budget)
     obj = _callbacks(memo, n)
     n0 = problem.n_evals
     q = ca.MX.sym("q", n)
@@ -206,10 +219,19 @@ def _ipopt(problem, q0, lb, ub, max_iter):
                         "ipopt.acceptable_obj_change_tol": 1e-6, "ipopt.mu_strategy": "adaptive",
                         "ipopt.hessian_approximation": "exact", "ipopt.sb": "yes",
                         "ipopt.max_wall_time": 120.0})
-    sol = solver(x0=q0, lbx=lb, ubx=ub)
-    qs = np.asarray(sol["x"]).ravel()
-    stats = solver.stats()
+    try:
+        sol = solver(x0=q0, lbx=lb, ubx=ub)
+        qs = np.asarray(sol["x"]).ravel()
+        stats = solver.stats()
+    except RuntimeError:
+        if memo.best[1] is None or memo.used < (budget or 0):
+            raise
+        qs, stats = memo.best[1], {"return_status": "Simulation_Budget_Spent", "iter_count": -1}
+    memo.budget = None                     # the final evaluation is always allowed
     r, _ = memo.get(qs, False)
+    if memo.best[1] is not None and (r is None or memo.best[0] < float(r @ r)):
+        qs = memo.best[1]                  # IPOPT's last iterate can be worse than a point it visited
+        r, _ = memo.get(qs, False)
     if r is None:
         raise SolveError("the fitted parameters do not give a converged simulation")
     problem.values = problem.unpack(qs)
@@ -284,7 +306,7 @@ def fit_stage(problem: Problem, max_knots=3, max_iter=40):
             problem.curves = dict(problem.curves)
             problem.curves[c] = new
             try:
-                q, cost_new, st = optimize(problem, max(10, max_iter // 2), recentre=1)
+                q, cost_new, st = optimize(problem, max(10, max_iter // 2), recentre=1, budget=40)
             except SolveError:
                 cost_new = np.inf
             if significant(cost, cost_new, n_obs):
