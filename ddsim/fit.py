@@ -410,16 +410,20 @@ def references(model_name, problem, chain_q, q_slices, exps_by_curve):
                 out = out + (samples[:, q_slices[k]] @ rows[k] if k in q_slices else rows[k] @ problem.values[k])
             return out
         ks = per_sample(rows_at)
-        ref[c] = {"value": float(K(rows_at, problem.values)), "units": units, "at": at,
+        # the value is the posterior median; the least-squares point (`fit`) is where the posterior
+        # was linearized, and differs from it where noise weighting or an unfinished fit moved it
+        ref[c] = {"value": float(np.median(ks)), "fit": float(K(rows_at, problem.values)), "units": units, "at": at,
                   "measure": "Green strain" if c.startswith("stretch") else
                   ("engineering shear strain" if c == "shear" else "curvature (1/m)"),
                   "ci90": [float(np.percentile(ks, 5)), float(np.percentile(ks, 95))]}
-        med, lo, hi = [], [], []
+        med, lo, hi, lsq = [], [], [], []
         for s in grid:
             rows = probe_rows(model_name, problem.curves, c, s)
             v = per_sample(rows)
-            med.append(K(rows, problem.values)), lo.append(np.percentile(v, 5)), hi.append(np.percentile(v, 95))
+            med.append(np.median(v)), lo.append(np.percentile(v, 5)), hi.append(np.percentile(v, 95))
+            lsq.append(K(rows, problem.values))
         bands[c] = {"strain": grid, "median": np.array(med), "lo": np.array(lo), "hi": np.array(hi),
+                    "lsq": np.array(lsq),
                     "units": units, "at": at, "measure": ref[c]["measure"]}
     return ref, bands
 

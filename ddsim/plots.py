@@ -29,7 +29,9 @@ def stiffness_curves(path, model, curves):
     for ax, n in zip(np.atleast_1d(axes), names):
         c = curves[n]
         ax.fill_between(c["strain"], c["lo"], c["hi"], color="C0", alpha=0.3, label="90% credible")
-        ax.plot(c["strain"], c["median"], "C0-", label="fit")
+        ax.plot(c["strain"], c["median"], "C0-", label="posterior median")
+        if c.get("lsq") is not None:
+            ax.plot(c["strain"], c["lsq"], "C3:", lw=1, label="least squares")
         if c.get("truth") is not None:
             ax.plot(c["strain"], c["truth"], "k--", label="truth")
         ax.axvline(c["at"], color="0.5", lw=0.8, ls=":")
