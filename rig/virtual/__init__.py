@@ -3,7 +3,7 @@
     capture(spec, out_dir)     simulate one experiment on a virtual specimen and write the
                                measurement bundle the real rig would produce (ddsim.io)
     truth_curves(spec_world)   the truth's effective stiffness curves, probed on the world's
-                               own energy (for tests only: the fitter never sees the truth)
+                               own material and mesh (for tests only: the fitter never sees it)
 
 spec = {"name", "kind": "cloth", "world": {truth, divisions, seed, noise, protocol, effects},
         "experiment": {"name", "type", "direction", "role", ...}}. The bundle never carries the
@@ -17,6 +17,7 @@ import zlib
 
 import numpy as np
 
+from ddsim.io import write_bundle
 from ddsim.io.bundle import Bundle, Clip, Cord, Support, Tracked
 
 from . import protocols, sensors
@@ -26,11 +27,6 @@ from .world import GRAVITY, WorldMesh, bending_per_area, curve_ratio, jittered_m
 THICKNESS_M = 0.0005
 NOISE_KEYS = ("position_m", "force_rel", "force_offset_N")
 EFFECTS: dict = {}               # name -> hook (material, sensor or world effect); a later issue
-
-
-def _write_bundle(path, bundle):
-    from ddsim.io import write_bundle
-    write_bundle(path, bundle)
 
 
 def streams(seed: int, name: str, n: int = 5) -> list[np.random.Generator]:
@@ -65,23 +61,29 @@ def _progress(name):
 
 def capture(spec: dict, out_dir, progress=True) -> None:
     """Simulate spec["experiment"] in the world spec["world"] and write its measurement bundle
-    to the folder out_dir."""
+    to the folder out_dir (nothing is written if a frame fails to converge)."""
     world, exp = spec["world"], dict(spec["experiment"])
     name = exp["name"]
-    noise = {k: float(world.get("noise", {}).get(k, 0.0)) for k in NOISE_KEYS}
     material = load_truth(world["truth"])
     material, noise_cfg = apply_effects(world.get("effects"), material, dict(world.get("noise", {})))
     rng_mesh, rng_geo, rng_clip, rng_cord, _ = streams(world.get("seed", 0), name)
     mesh = world_mesh(world, material, name, rng_mesh)
     proto = protocols.build(exp, world.get("protocol", {}), mesh, material)
-    scene = proto.scene
     t0 = time.perf_counter()
-    states = simulate(scene, proto.loads, label=f"rig.virtual {name}",
+    states = simulate(proto.scene, proto.loads, label=f"rig.virtual {name}",
                       progress=_progress(name) if progress else None)
     if progress:
         print(f"rig.virtual {name}: {len(states)} frames in {time.perf_counter() - t0:.1f} s",
               file=sys.stderr, flush=True)
+    bundle = measure(spec, world, material, mesh, proto, states, noise_cfg, (rng_geo, rng_clip, rng_cord))
+    write_bundle(out_dir, bundle)
 
+
+def measure(spec, world, material, mesh, proto, states, noise_cfg, rngs) -> Bundle:
+    """What the rig's sensors report of the simulated frames (sensors.py), as a Bundle."""
+    rng_geo, rng_clip, rng_cord = rngs
+    scene = proto.scene
+    noise = {k: float(noise_cfg.get(k, 0.0)) for k in NOISE_KEYS}
     x = np.stack([s.x for s in states])                       # (T, V, 3)
     t = np.stack([s.t for s in states])                       # (T, C, 3)
     occluded = np.zeros(mesh.n, bool)
@@ -93,42 +95,48 @@ def capture(spec: dict, out_dir, progress=True) -> None:
     cords = []
     sigma_deg = sensors.direction_sigma_deg(noise_cfg)
     for i, cord in enumerate(scene.cords):
-        anchor = scene.clip_anchor(cord.clip) + t[:, cord.clip]
-        d = cord.pulley - anchor
+        d = cord.pulley - (scene.clip_anchor(cord.clip) + t[:, cord.clip])
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         tension = np.array([load.tension[i] for load in proto.loads])
         reading = sensors.load_cell(tension, noise["force_rel"], noise["force_offset_N"], rng_cord)
         cords.append(Cord(cord.name, scene.clips[cord.clip].name, reading,
                           sensors.cord_direction(d, sigma_deg, rng_cord)))
-    bundle = Bundle(
+    return Bundle(
         specimen={"name": spec["name"], "kind": spec.get("kind", "cloth"), "warp_angle_rad": 0.0,
                   "areal_density_kg_m2": material.density, "thickness_m": THICKNESS_M},
-        experiment=exp, rest_uv=mesh.uv, rest_xyz=scene.X, triangles=mesh.tris,
+        experiment=dict(spec["experiment"]), rest_uv=mesh.uv, rest_xyz=scene.X, triangles=mesh.tris,
         time_s=proto.time_s, gravity=GRAVITY.copy(), noise=noise, clips=clips, cords=cords,
         supports=[Support(**s) for s in proto.supports], tracked=Tracked(pos, conf),
         frame_labels=proto.labels,
         meta={"source": "rig.virtual", "world_divisions": int(world.get("divisions", 24))},
     )
-    _write_bundle(out_dir, bundle)
+
+
+def membrane_curve(material, i: int):
+    """K(s) = S_i / s along e = s e_i: (dW/dG) / G of the probe (the stress is dW/dG along it,
+    for a secant material too); the tangent dS_i/de_i at s = 0."""
+    def K(strains):
+        s = np.atleast_1d(np.asarray(strains, dtype=float))
+        e = np.zeros((len(s), 3))
+        e[:, i] = s
+        _, S, D = material.membrane(e)
+        small = np.abs(s) < 1e-12
+        return np.where(small, D[:, i, i], S[:, i] / np.where(small, 1.0, s))
+    return K
 
 
 def truth_curves(spec_world: dict) -> dict:
-    """name -> K(strains) of the truth, probed on the world's own energy (see ddsim.cloth.probes
-    for the same definitions on the fitting side): stretch_warp, stretch_weft, shear (N/m),
-    bend_warp, bend_weft (N m)."""
+    """name -> K(strains) of the truth, probed on the world's own material and mesh (the same
+    definitions as ddsim.cloth.probes on the fitting side): stretch_warp, stretch_weft under
+    F = diag(sqrt(1 + 2G), 1) (or along v), shear under pure shear (G_uu = G_vv = 0, 2 G_uv =
+    gamma), all N/m; bend_warp, bend_weft: B(kappa) = (dW/dkappa) / kappa (N m) of a world mesh
+    rolled onto a cylinder along u (or v), interior hinges per the rest area they cover."""
     material = load_truth(spec_world["truth"])
     mesh = world_mesh(spec_world, material, "truth_curves")
-
-    def membrane(i):
-        def W(s):
-            e = np.zeros((1, 3))
-            e[0, i] = s
-            return float(material.psi(e)[0])
-        return lambda strains: curve_ratio(W, np.atleast_1d(strains), floor=1e-3)
 
     def bending(along):
         W = lambda k: bending_per_area(mesh, material, float(k), along)   # noqa: E731
         return lambda kappas: curve_ratio(W, np.atleast_1d(kappas), floor=1.0)
 
-    return {"stretch_warp": membrane(0), "stretch_weft": membrane(1), "shear": membrane(2),
-            "bend_warp": bending("u"), "bend_weft": bending("v")}
+    return {"stretch_warp": membrane_curve(material, 0), "stretch_weft": membrane_curve(material, 1),
+            "shear": membrane_curve(material, 2), "bend_warp": bending("u"), "bend_weft": bending("v")}

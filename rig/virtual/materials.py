@@ -1,8 +1,9 @@
 """Truth materials of the virtual world: the Wang et al. 2011 tables and synthetic St.VK curves.
 
 A material gives the world:
-- `membrane(e)`: energy density per rest area psi and its first and second derivatives with
-  respect to the strain vector e = (G_uu, G_vv, gamma = 2 G_uv), one row per element;
+- `membrane(e)`: per element (rows of e = (G_uu, G_vv, gamma = 2 G_uv)) the energy density per
+  rest area psi, the stress S = d psi / de and the tangent D = dS/de. `conservative` says
+  whether psi exists: the Wang cloth is ARCSim's secant model (psi None, D non-symmetric);
 - `hinge(alpha, kappa)`: Psi(kappa) = int_0^|kappa| ke(k) k dk with Psi' and Psi'', where ke
   (N m) is the hinge stiffness for fold-line angle alpha (rad, [0, pi/2] from u) and curvature
   kappa = theta l / (A0 + A1); the hinge energy is (A0 + A1) / 4 Psi(kappa), which is ARCSim's
@@ -34,42 +35,10 @@ SYNTHETIC_DENSITY = 0.2          # kg/m^2
 BEND_CAL_A = 0.22702
 BEND_CAL_B = 0.02205
 
-FD_STEP = 1e-5                   # strain step of the numerical derivatives of psi
+FD_STEP = 1e-6                   # strain step of the numerical tangent of the Wang stress
 
-
-# --- numerical derivatives of an energy density --------------------------------------
 
 _EYE = np.eye(3)
-_PAIRS = [(0, 1), (0, 2), (1, 2)]
-
-
-def numeric_derivs(psi, e: np.ndarray, h: float = FD_STEP, extra=None):
-    """psi(e), d psi / de (n, 3), d2 psi / de2 (n, 3, 3) by central differences (19 evaluations
-    per row, one vectorized call psi(e19, extra19), `extra` per-row data passed along).
-    The world is defined by its energy; derivatives to ~1e-8."""
-    n = len(e)
-    pts = [e]
-    for i in range(3):
-        pts += [e + h * _EYE[i], e - h * _EYE[i]]
-    for i, j in _PAIRS:
-        a, b = h * _EYE[i], h * _EYE[j]
-        pts += [e + a + b, e + a - b, e - a + b, e - a - b]
-    if extra is None:
-        f = psi(np.concatenate(pts))
-    else:
-        f = psi(np.concatenate(pts), np.concatenate([extra] * len(pts)))
-    f = f.reshape(len(pts), n)
-    f0 = f[0]
-    grad = np.empty((n, 3))
-    hess = np.empty((n, 3, 3))
-    for i in range(3):
-        fp, fm = f[1 + 2 * i], f[2 + 2 * i]
-        grad[:, i] = (fp - fm) / (2 * h)
-        hess[:, i, i] = (fp - 2 * f0 + fm) / h ** 2
-    for m, (i, j) in enumerate(_PAIRS):
-        pp, pm, mp, mm = f[7 + 4 * m: 11 + 4 * m]
-        hess[:, i, j] = hess[:, j, i] = (pp - pm - mp + mm) / (4 * h * h)
-    return f0, grad, hess
 
 
 # --- piecewise-linear stiffness curves and their secant energies -----------------------
@@ -97,9 +66,11 @@ class PL:
         self.A = np.concatenate([values[..., :1], values[..., :-1] - m * knots[:-1], values[..., -1:]], axis=-1)
 
     def _seg(self, s):
-        j = np.searchsorted(self.knots, s, side="right")
-        take = lambda M: np.take_along_axis(np.broadcast_to(M, np.shape(s) + M.shape[-1:]), j[..., None], -1)[..., 0]  # noqa: E731
-        return take(self.A), take(self.B)
+        """A, B of the segment holding each s >= 0."""
+        j = np.searchsorted(self.knots, s, side="right")[..., None]
+        shape = np.shape(s) + self.A.shape[-1:]
+        return (np.take_along_axis(np.broadcast_to(self.A, shape), j, -1)[..., 0],
+                np.take_along_axis(np.broadcast_to(self.B, shape), j, -1)[..., 0])
 
     def k(self, s):
         A, B = self._seg(np.abs(s))
@@ -117,10 +88,10 @@ class PL:
 
 # --- Wang et al. 2011 tables (README interpretation, ARCSim's reading) ------------------
 
-W_MAX = 7.0 / 6.0                # principal stretch of rows 1..5
-SIGMA_MAX = (W_MAX ** 2 - 1) / 2 # the Green strain where s = clamp(6 (w - 1), 0, 1) reaches 1
+ROUND_S = 0.02                   # the clamps of s round off within this much of 0 and 1
+ROUND_T = 0.5                    # N/m, band of the t >= 0 and t_s >= floor clamps
 EPS_ISO = 0.01                   # eigenvalue gap of C below which the angle dependence fades
-EPS_CONE = 1e-3                  # rounds the cone of the largest eigenvalue of G at isotropy
+EPS_CONE = 1e-3                  # rounds the cone of the largest eigenvalue of C at isotropy
 SHEAR_FLOOR = 0.5                # t_s never drops below this fraction of row 0's (see WangMaterial)
 
 
@@ -153,38 +124,32 @@ def bend_curves(bending: np.ndarray, alpha) -> PL:
     return PL(2.0 * 5.0 * np.arange(5), np.maximum(rows, 0.0))
 
 
-def phi_ray(g):
-    """Phi(g) = int_0^g sigma s(sigma) d sigma, s(sigma) = clamp(6 (sqrt(1 + 2 sigma) - 1), 0, 1):
-    closed form, and its Taylor series where the closed form would cancel."""
-    g = np.maximum(np.asarray(g, dtype=float), 0.0)
-    F = lambda u: 1.5 * (0.4 * u ** 2.5 - 0.5 * u * u - (2.0 / 3.0) * u ** 1.5 + u)   # noqa: E731
-    top = np.minimum(g, SIGMA_MAX)
-    closed = F(1 + 2 * top) - F(1.0) + 0.5 * (g * g - top * top)
-    # series: 6 sigma (sqrt(1 + 2 sigma) - 1) = 6 sum_n binom(1/2, n) 2^n sigma^(n+1), n >= 1
-    series, c = np.zeros_like(g), 1.0
-    for n in range(1, 16):
-        c *= (0.5 - (n - 1)) / n                      # binom(1/2, n)
-        series += 6 * c * 2 ** n * g ** (n + 2) / (n + 2)
-    return np.where(g < 0.05, series, closed)
+def ramp(y, d: float):
+    """max(y, 0) with the corner rounded over |y| < d (C2 quartic d (t+1)^3 (3-t) / 16)."""
+    t = np.clip(y / d, -1.0, 1.0)
+    return np.where(y >= d, y, np.where(y <= -d, 0.0, d * (t + 1) ** 3 * (3 - t) / 16))
 
 
-def ray_mean(g, alpha, beta):
-    """int_0^1 tau f(s(tau g)) d tau for f(s) = max(0, alpha + (beta - alpha) s): the mean of a
-    clamped, s-interpolated table component along the ray tau G, g the largest eigenvalue of G.
-    Closed form: the piecewise-linear f is positive on one interval of s."""
-    g = np.asarray(g, dtype=float)[:, None]
-    alpha, beta = np.broadcast_arrays(alpha, beta)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s_star = np.clip(alpha / (alpha - beta), 0.0, 1.0)
-    sigma_star = ((1 + s_star / 6) ** 2 - 1) / 2
-    rising, falling = (alpha < 0) & (beta > 0), (alpha >= 0) & (beta < 0)
-    gp = np.maximum(g, 0.0)
-    lo = np.where(rising, np.minimum(sigma_star, gp), 0.0)
-    hi = np.where(falling, np.minimum(sigma_star, gp), gp)
-    hi = np.where((alpha < 0) & (beta <= 0), lo, hi)
-    P = alpha * (hi * hi - lo * lo) / 2 + (beta - alpha) * (phi_ray(hi) - phi_ray(lo))
-    small = g <= 1e-12
-    return np.where(small, 0.5 * np.maximum(alpha, 0.0), P / np.where(small, 1.0, g * g))
+def clamp01(y, d: float):
+    """clamp(y, 0, 1), C2, exact outside (0, 2d) and (1 - 2d, 1): the corners are rounded
+    inside the interval (quintic 6 t^3 - 8 t^4 + 3 t^5), so s = 0 at w <= 1 and s = 1 at
+    w >= 7/6 stay exact and the table nodes are reproduced."""
+    def up(z):                     # 0 for z <= 0, z for z >= 2d
+        t = np.clip(z / (2 * d), 0.0, 1.0)
+        return np.where(z >= 2 * d, z, 2 * d * t ** 3 * (6 - 8 * t + 3 * t * t))
+    y = np.clip(y, -1.0, 2.0)
+    return np.where(y <= 0.5, up(y), 1.0 - up(1.0 - y))
+
+
+def quadratic(k: np.ndarray, e: np.ndarray):
+    """psi = 1/2 k_uu G_uu^2 + k_uv G_uu G_vv + 1/2 k_vv G_vv^2 + k_s G_uv^2 for constant k (n, 4):
+    value, gradient and Hessian in e = (G_uu, G_vv, gamma)."""
+    n = len(e)
+    M = np.zeros((n, 3, 3))
+    M[:, 0, 0], M[:, 1, 1], M[:, 2, 2] = k[:, 0], k[:, 2], 0.5 * k[:, 3]
+    M[:, 0, 1] = M[:, 1, 0] = k[:, 1]
+    S = np.einsum("nij,nj->ni", M, e)
+    return 0.5 * np.einsum("ni,ni->n", S, e), S, M
 
 
 def angle_spline(stretching: np.ndarray) -> CubicSpline:
@@ -193,36 +158,33 @@ def angle_spline(stretching: np.ndarray) -> CubicSpline:
     return CubicSpline(nodes, stretching[1:][[4, 3, 2, 1, 0, 1, 2, 3, 4]], bc_type="periodic")
 
 
-def principal_stretch(e: np.ndarray):
-    """w = sqrt(largest eigenvalue of C = I + 2G) and its direction folded into [0, pi/2]."""
-    a, b, c = 1 + 2 * e[:, 0], 1 + 2 * e[:, 1], e[:, 2]        # C = [[a, c], [c, b]]
-    lam = 0.5 * (a + b) + np.sqrt(0.25 * (a - b) ** 2 + c * c)
-    phi = np.abs(0.5 * np.arctan2(2 * c, a - b))
-    return np.sqrt(np.maximum(lam, 0.0)), phi
-
-
 class WangMaterial:
-    """The Wang et al. 2011 table (README interpretation) as a conservative energy.
+    """The Wang et al. 2011 table as ARCSim uses it: the secant stress S = M(t(G)) G, i.e. the
+    gradient of 1/2 k_uu G_uu^2 + k_uv G_uu G_vv + 1/2 k_vv G_vv^2 + k_s G_uv^2 with k = 2 t(G)
+    held constant while differentiating (README). This force field is not a gradient; the world
+    solves F(x) = 0 for it (Newton on the residual with the consistent, non-symmetric tangent).
 
-    ARCSim's force is the secant stress S = M(t(G)) G with t(G) the table lookup held constant
-    (not a gradient). The literal energy 1/2 G.M(t(G)).G has a stress *drop* where s saturates
-    at w = 7/6 (30 % for gray-interlock) and loses stability there. The world uses instead the
-    energy whose gradient is the secant stress along every ray tau G (proportional loading):
-        psi(G) = int_0^1 S(tau G) . G d tau = 1/2 k_uu G_uu^2 + k_uv G_uu G_vv + 1/2 k_vv G_vv^2
-                 + k_s G_uv^2,   k = 4 int_0^1 tau t(tau G) d tau   (= 2 t for constant t).
-    So uniaxial probes return exactly K(G) = 2 t_uu(s(G), 0) etc. Along a ray the principal
-    direction is fixed and w(tau G) = sqrt(1 + 2 tau g1), g1 the largest eigenvalue of G, which
-    gives the closed form of `ray_mean`. Smoothing, all documented here:
+    Why not an energy: the literal energy 1/2 G.M(t(G)).G has a stress drop where s saturates
+    at w = 7/6 (30 % for gray-interlock) and, through the principal-direction dependence of the
+    coupling k_uv, rotating the strain lowers it under lateral contraction: a stretched sample
+    collapses into zig-zag shear (no equilibrium under 0.5 N at divisions 10). The radial
+    integral of the secant stress (an energy equal to it along proportional paths) keeps the
+    second instability. The secant model has neither, and its uniaxial and pure-shear probes
+    are exactly the table: K = 2 t_uu(s, 0 deg) with w = sqrt(1 + 2G), 2 t_vv(s, 90 deg), and
+    t_s(s, 45 deg) with w = sqrt(1 + gamma) in pure shear.
+
+    Smoothing and safeguards, all here:
+    - the clamps of s: rounded inside [0, 1] (clamp01), exact at w = 1 and w = 7/6;
+    - the clamps t >= 0 and t_s >= floor: rounded over ROUND_T;
     - the angle: the periodic C2 cubic spline through the five rows (exact at the nodes; a
       bilinear kink at the 0 and 90 deg nodes, where uniaxial tests sit, stalls Newton);
     - near isotropic strain, where the principal direction is undefined, the angle dependence
-      fades into its mean over angles (EPS_ISO), and the cone of g1 is rounded (EPS_CONE);
-    - t_s >= SHEAR_FLOOR x row 0's t_s: rows with t_s < 0 (ARCSim clamps them to 0) leave a
-      stretched cloth with no shear stiffness, and the angle-dependent coupling then makes it
-      collapse in a zig-zag shear pattern (no equilibrium under 0.5 N at divisions 10).
-    psi is differentiated numerically (numeric_derivs)."""
+      fades into its mean over angles (EPS_ISO), and the cone of w is rounded (EPS_CONE);
+    - t_s >= SHEAR_FLOOR x row 0's t_s: rows with t_s < 0 (ARCSim clamps them to 0) would
+      leave a stretched cloth with no shear stiffness at all (a singular tangent)."""
 
     kind = "wang2011"
+    conservative = False
 
     def __init__(self, table: dict, name: str = "table"):
         self.name = name
@@ -236,37 +198,37 @@ class WangMaterial:
         self.mean_row = self.spline.integrate(-np.pi / 2, np.pi / 2) / np.pi
         self.floor = np.array([0.0, 0.0, 0.0, SHEAR_FLOOR * max(self.stretching[0, 3], 0.0)])
 
-    def directions(self, e: np.ndarray) -> np.ndarray:
-        """The angle-interpolated rows t1 (n, 4) at the principal direction of each strain,
-        faded into their mean over angles near isotropy."""
+    def t(self, e: np.ndarray) -> np.ndarray:
+        """t(G) (n, 4): the world's table lookup (wang_stretch_t with the smoothing above)."""
         guu, gvv, gam = e[:, 0], e[:, 1], e[:, 2]
-        theta = 0.5 * np.arctan2(gam, guu - gvv)                  # max principal direction, from u
-        gap2 = (guu - gvv) ** 2 + gam ** 2                       # (eigenvalue gap of C / 2)^2
-        mu = (4 * gap2 / (4 * gap2 + EPS_ISO ** 2))[:, None]
-        return mu * self.spline(theta) + (1 - mu) * self.mean_row
+        dev2 = 0.25 * (guu - gvv) ** 2 + 0.25 * gam ** 2           # (half the eigenvalue gap of G)^2
+        lam = 1 + guu + gvv + 2 * (np.sqrt(dev2 + EPS_CONE ** 2) - EPS_CONE)   # largest of C
+        s = clamp01(6.0 * (np.sqrt(np.maximum(lam, 1e-12)) - 1.0), ROUND_S)[:, None]
+        theta = 0.5 * np.arctan2(gam, guu - gvv)                   # max principal direction, from u
+        mu = (16 * dev2 / (16 * dev2 + EPS_ISO ** 2))[:, None]      # gap of C = 4 sqrt(dev2)
+        rows = mu * self.spline(theta) + (1 - mu) * self.mean_row
+        t = ramp((1 - s) * self.stretching[0] + s * rows, ROUND_T)
+        return self.floor + ramp(t - self.floor, ROUND_T)
 
-    def t_along_ray(self, e: np.ndarray, rows=None) -> np.ndarray:
-        """int_0^1 tau t(tau G) d tau (n, 4) for the strains e, with the angle rows frozen at
-        `rows` (the directions of another configuration) or taken from e itself."""
-        guu, gvv, gam = e[:, 0], e[:, 1], e[:, 2]
-        dev = np.sqrt(0.25 * (guu - gvv) ** 2 + 0.25 * gam ** 2)   # half the eigenvalue gap of G
-        g1 = 0.5 * (guu + gvv) + np.sqrt(dev ** 2 + EPS_CONE ** 2) - EPS_CONE
-        rows = self.directions(e) if rows is None else rows
-        c0 = self.floor
-        return c0 / 2 + ray_mean(g1, self.stretching[0] - c0, rows - c0)
-
-    def psi(self, e: np.ndarray, rows=None) -> np.ndarray:
-        k = 4.0 * self.t_along_ray(e, rows)
-        guu, gvv, guv = e[:, 0], e[:, 1], 0.5 * e[:, 2]
-        return (0.5 * k[:, 0] * guu ** 2 + k[:, 1] * guu * gvv + 0.5 * k[:, 2] * gvv ** 2
-                + k[:, 3] * guv ** 2)
+    def stress(self, e: np.ndarray) -> np.ndarray:
+        """Secant stress S = d psi / de at frozen k = 2 t(e), conjugate to e = (G_uu, G_vv, gamma)."""
+        return quadratic(2.0 * self.t(e), e)[1]
 
     def membrane(self, e, frozen=None):
-        return numeric_derivs(self.psi, e, extra=frozen)
+        """(None, S (n, 3), D = dS/de (n, 3, 3), non-symmetric, by central differences); with
+        `frozen` t (n, 4), the quadratic energy q_t(e) of that stiffness and its derivatives."""
+        if frozen is not None:
+            return quadratic(2.0 * frozen, e)
+        h = FD_STEP
+        n = len(e)
+        pts = [e] + [e + sg * h * _EYE[j] for j in range(3) for sg in (1.0, -1.0)]
+        S = self.stress(np.concatenate(pts)).reshape(7, n, 3)
+        D = np.stack([(S[1 + 2 * j] - S[2 + 2 * j]) / (2 * h) for j in range(3)], axis=-1)
+        return None, S[0], D
 
     def hinge(self, alpha, kappa):
-        """Psi, Psi', Psi'' of the secant bending energy: the moment is ARCSim's ke(kappa) theta
-        force exactly (the literal ke(kappa) theta^2 energy would drop at kappa / 2 = 20 1/m)."""
+        """Psi, Psi', Psi'' of the secant bending energy: its moment is ARCSim's force
+        ke(kappa) theta exactly (in 1-D the secant force is a gradient)."""
         return bend_curves(self.bending, alpha).derivs(kappa)
 
     def bend_ke(self, alpha, kappa):
@@ -298,6 +260,8 @@ class StvkMaterial:
     derivatives). Bending ke(alpha) = ke_w sin^2 alpha + ke_f cos^2 alpha (alpha between the
     hinge edge and u: a fold line along v bends the warp), constant in curvature."""
 
+    conservative = True
+
     def __init__(self, kind: str, curves: dict, bend_warp: float, bend_weft: float, density: float):
         self.kind, self.name = kind, kind
         self.curves = curves
@@ -305,13 +269,8 @@ class StvkMaterial:
         self.ke = bend_ke_from_B(*self.B)
         self.density = float(density)
 
-    def psi(self, e):
-        return sum(self.curves[c].derivs(e[:, i])[0] for i, c in enumerate(("warp", "weft", "shear")))
-
-    def directions(self, e):
-        return None                       # no direction dependence: nothing to freeze
-
     def membrane(self, e, frozen=None):
+        """psi, S, D (diagonal); `frozen` is for secant materials and does not apply."""
         n = len(e)
         psi, grad, hess = np.zeros(n), np.empty((n, 3)), np.zeros((n, 3, 3))
         for i, c in enumerate(("warp", "weft", "shear")):

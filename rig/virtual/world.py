@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 from scipy.spatial import Delaunay
 
 from ddsim.geometry import dihedral, dihedral_angle, green_diag, green_shear, shape_coefficients
@@ -23,8 +24,8 @@ G_ABS = 9.81
 TABLE_SAG = 2e-5                # m, penetration of a vertex resting on the table under its own weight
 RTOL = 1e-8                     # gradient tolerance (N) relative to the frame's total load (N)
 MAX_ITER = 60
-MAX_OUTER = 100                 # updates of the frozen strain directions per load step
-INITIAL_INC = 1.0
+ROOT_ITER = 12                  # residual Newton iterations before a Picard step
+MAX_PICARD = 40
 MAX_STEP = 0.01                 # m, cap on one Newton step
 MIN_LOAD_STEP = 1.0 / 1024      # continuation gives up below this fraction of a frame's load step
 
@@ -120,8 +121,10 @@ def strains(mesh: WorldMesh, x: np.ndarray) -> np.ndarray:
 
 
 def membrane_terms(mesh: WorldMesh, material, x: np.ndarray, frozen=None):
-    """Continuum membrane energy A psi(G) per triangle, chain rule through e = (G_uu, G_vv, 2 G_uv);
-    `frozen`: per-element direction data held fixed while differentiating (materials.WangMaterial)."""
+    """Continuum membrane energy A psi(G) per triangle (None for a secant material), its gradient
+    A S . de/dx and tangent A (de/dx^T D de/dx + S . d2e/dx2), through e = (G_uu, G_vv, 2 G_uv);
+    D = dS/de is non-symmetric for a secant material; `frozen`: the secant stiffness held fixed
+    (an energy again: one Picard step of the secant model)."""
     parts = [green_diag(x, mesh.tris, mesh.beta, 0), green_diag(x, mesh.tris, mesh.beta, 1),
              green_shear(x, mesh.tris, mesh.beta)]
     e = np.column_stack([p[0] for p in parts])
@@ -129,7 +132,7 @@ def membrane_terms(mesh: WorldMesh, material, x: np.ndarray, frozen=None):
     Hs = np.stack([p[2] for p in parts], axis=1)                  # (F, 3, 9, 9)
     psi, dpsi, d2psi = material.membrane(e, frozen)
     A = mesh.area
-    energy = float(A @ psi)
+    energy = None if psi is None else float(A @ psi)
     grad = A[:, None] * np.einsum("fi,fik->fk", dpsi, J)
     hess = A[:, None, None] * (np.einsum("fij,fik,fjl->fkl", d2psi, J, J)
                                + np.einsum("fi,fikl->fkl", dpsi, Hs))
@@ -265,7 +268,6 @@ class Solver:
             if np.any(owner[clip.vertices] >= 0):
                 raise WorldError(f"{label}: clip {clip.name!r} overlaps another clip")
             owner[clip.vertices] = c
-        self.owner = owner
         free_v = np.flatnonzero(owner < 0)
         free_c = [c for c, clip in enumerate(scene.clips) if not clip.fixed]
         base = np.full(V, -1)
@@ -352,8 +354,10 @@ class Solver:
     # -- the total energy ------------------------------------------------------------------
 
     def energy(self, ref: State, load: Load, d: np.ndarray, frozen=None):
-        """E, gradient and sparse Hessian at ref + d. Linear terms (gravity, cords) are taken
-        relative to ref so that small energy differences survive roundoff near convergence."""
+        """E, gradient (the residual force) and the element blocks of the Hessian at ref + d.
+        Linear terms (gravity, cords) are taken relative to ref so that small energy differences
+        survive roundoff near convergence. For a secant material E lacks the membrane part and
+        the membrane blocks are the non-symmetric tangent of its force."""
         scene, mesh = self.scene, self.scene.mesh
         disp = self.expand(d)
         x = ref.x + disp
@@ -367,7 +371,7 @@ class Solver:
             m = idx >= 0
             g += np.bincount(idx[m], ge.ravel()[m], n)
         grav = load.gravity * GRAVITY
-        E = Em + Eb - float(mesh.mass @ (disp @ grav))
+        E = (Em or 0.0) + Eb - float(mesh.mass @ (disp @ grav))
         gv = -mesh.mass[:, None] * grav[None, :]
         diag = np.zeros_like(x)
         if scene.table:
@@ -398,9 +402,8 @@ class Solver:
         return E, g, (Hm, Hb, data)
 
     def hessian(self, parts, project: bool = False):
-        """Sparse Hessian from the element blocks; with `project`, each element's block is
-        clamped to positive semidefinite (projected Newton) -- used only while the true Hessian
-        is indefinite, since the Wang energies are not convex away from equilibrium."""
+        """Sparse Hessian (or the residual's tangent) from the element blocks; with `project`,
+        each element's block clamped to positive semidefinite (projected Newton)."""
         Hm, Hb, rest = parts
         blocks = [Hm, Hb]
         if project:
@@ -410,10 +413,18 @@ class Solver:
 
     # -- equilibrium ------------------------------------------------------------------------
 
-    def newton(self, ref: State, load: Load, frozen, tol: float, label: str):
-        """Reduced increment d of the equilibrium from ref under load, or None.
+    def minimize(self, ref: State, load: Load, tol: float, label: str, frozen=None):
+        """Reduced increment d of the equilibrium from ref (a minimum of the total energy), or None.
+        Plain Newton first; if it fails, projected Newton (element blocks clamped to positive
+        semidefinite wherever the assembled Hessian is indefinite), slower but robust."""
+        for project in (False, True):
+            d = self._newton(ref, load, tol, label, frozen, project)
+            if d is not None:
+                return d
+        return None
 
-        Converged means: some evaluated configuration has max |gradient| < tol. The check runs
+    def _newton(self, ref, load, tol, label, frozen, project):
+        """Converged means: some evaluated configuration has max |gradient| < tol. The check runs
         on every evaluation, line-search trials included, because near the solution a full
         Newton step can lower E by less than E's roundoff and be rejected."""
         def fun(d):
@@ -421,7 +432,7 @@ class Solver:
             if g.size == 0 or np.abs(g).max() < tol:
                 raise _Converged(d)
             H = self.hessian(parts)
-            if not positive_definite(H):
+            if project and not positive_definite(H):
                 H = self.hessian(parts, project=True)
             return E, g, H
 
@@ -433,6 +444,34 @@ class Solver:
             return done.d
         return None
 
+    def root(self, ref: State, load: Load, tol: float, max_iter: int = MAX_ITER):
+        """Reduced increment d with residual force F = 0 (a secant material has no energy), or
+        None: Newton with the consistent non-symmetric tangent, backtracking on |F|^2."""
+        d = np.zeros(self.n)
+        _, F, parts = self.energy(ref, load, d)
+        for _ in range(max_iter):
+            if F.size == 0 or np.abs(F).max() < tol:
+                return d
+            try:
+                step = -spla.splu(self.hessian(parts)).solve(F)
+            except RuntimeError:
+                return None
+            if not np.all(np.isfinite(step)):
+                return None
+            m = np.abs(step).max()
+            if m > MAX_STEP:
+                step *= MAX_STEP / m
+            t, merit = 1.0, float(F @ F)
+            while True:
+                _, Fn, pn = self.energy(ref, load, d + t * step)
+                if float(Fn @ Fn) <= (1 - 1e-4 * t) * merit:
+                    break
+                t *= 0.5
+                if t < 1e-6:
+                    return None
+            d, F, parts = d + t * step, Fn, pn
+        return None
+
     def advance(self, ref: State, d: np.ndarray) -> State:
         t = ref.t.copy()
         for c in self.free_c:
@@ -440,32 +479,31 @@ class Solver:
         return State(ref.x + self.expand(d), t)
 
     def equilibrium(self, state: State, load_from: Load, load_to: Load, label: str) -> State | None:
-        """Equilibrium under load_to from the warm start, or None if Newton does not converge.
-
-        A material whose stiffness depends on the principal strain direction (the Wang tables)
-        is differentiated with those directions held fixed (as ARCSim holds its whole stiffness);
-        the directions are then updated from the solution until they are consistent with it:
-        the frame is done when the gradient with the directions of the frame itself is < tol."""
-        mesh, material = self.scene.mesh, self.scene.material
+        """Equilibrium under load_to from the warm start, or None if the solver does not converge
+        (max |residual force| < RTOL x the frame's total load)."""
         ref = self.reference(state, load_from, load_to)
         tol = RTOL * self.force_scale(load_to)
-        frozen = material.directions(strains(mesh, ref.x))
-        for _ in range(MAX_OUTER):
-            d = self.newton(ref, load_to, frozen, tol, label)
+        material = self.scene.material
+        if getattr(material, "conservative", True):
+            d = self.minimize(ref, load_to, tol, label)
+            return None if d is None else self.advance(ref, d)
+        # secant material: Newton on the residual; where it fails (far from the solution, large
+        # rotations), Picard steps -- minimize the energy of the stiffness frozen at the current
+        # strains, which is globally convergent -- bring it closer
+        for _ in range(MAX_PICARD):
+            d = self.root(ref, load_to, tol, ROOT_ITER)
+            if d is not None:
+                return self.advance(ref, d)
+            frozen = material.t(strains(self.scene.mesh, ref.x))
+            d = self.minimize(ref, load_to, tol, label, frozen)
             if d is None:
                 return None
             ref = self.advance(ref, d)
-            if frozen is None:
-                return ref
-            frozen = material.directions(strains(mesh, ref.x))
-            g = self.energy(ref, load_to, np.zeros(self.n), frozen)[1]
-            if g.size == 0 or np.abs(g).max() < tol:
-                return ref
         return None
 
     def step(self, state: State, load_from: Load, load_to: Load, label: str) -> State:
         """Equilibrium under load_to, subdividing the load step while Newton fails (continuation)."""
-        lam, inc = 0.0, INITIAL_INC
+        lam, inc = 0.0, 1.0
         while lam < 1.0:
             target = min(1.0, lam + inc)
             new = self.equilibrium(state, load_from.lerp(load_to, lam), load_from.lerp(load_to, target),
@@ -477,7 +515,7 @@ class Solver:
                                      f"{MIN_LOAD_STEP:g} at {lam:.4f} of the step)")
                 continue
             state, lam = new, target
-            inc = min(2 * inc, INITIAL_INC)
+            inc = min(2 * inc, 1.0)
         return state
 
 
