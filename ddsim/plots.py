@@ -63,7 +63,8 @@ def shear_plot(path, title, series):
     """Aggregate torque (N m) against effective shear angle (deg)."""
     fig, ax = plt.subplots(figsize=(5, 3.6))
     for s in series:
-        ax.plot(s["angle_deg"], s["torque_Nm"], s.get("style", "-"), label=s["label"], color=s.get("color"), ms=3)
+        kw = {"color": s["color"]} if s.get("color") else {}
+        ax.plot(s["angle_deg"], s["torque_Nm"], s.get("style", "-"), label=s["label"], ms=3, **kw)
     ax.set_xlabel("effective shear angle (deg)")
     ax.set_ylabel("aggregate torque (N m)")
     ax.set_title(title, fontsize=10)
@@ -75,9 +76,9 @@ def profiles(path, title, series):
     """Side-view profiles (x, z) in mm; series: list of dict(label, curves [(x, z)...], style)."""
     fig, ax = plt.subplots(figsize=(5, 3.6))
     for s in series:
+        kw = {"color": s["color"]} if s.get("color") else {}
         for i, (x, z) in enumerate(s["curves"]):
-            ax.plot(x, z, s.get("style", "-"), color=s.get("color"), ms=2, lw=1,
-                    label=s["label"] if i == 0 else None)
+            ax.plot(x, z, s.get("style", "-"), ms=2, lw=1, label=s["label"] if i == 0 else None, **kw)
     ax.axhline(0, color="0.6", lw=0.6)
     ax.set_aspect("equal")
     ax.set_xlabel("x (mm)")
