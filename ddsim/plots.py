@@ -44,32 +44,29 @@ def stiffness_curves(path, model, curves):
     save(fig, path)
 
 
-def force_displacement(path, title, series):
-    """series: list of dict(label, disp_mm, force_N, style, band=(lo, hi) in mm or None)."""
+def _series(path, title, series, x, y, xlabel, ylabel):
+    """Measured and simulated series on one axis; a series may carry a band (lo, hi) along x."""
     fig, ax = plt.subplots(figsize=(5, 3.6))
     for s in series:
-        if s.get("band") is not None:
-            ax.fill_betweenx(s["force_N"], s["band"][0], s["band"][1], alpha=0.25, color=s.get("color"))
         kw = {"color": s["color"]} if s.get("color") else {}
-        ax.plot(s["disp_mm"], s["force_N"], s.get("style", "-"), label=s["label"], ms=3, **kw)
-    ax.set_xlabel("clip displacement (mm)")
-    ax.set_ylabel("cord force (N)")
+        if s.get("band") is not None:
+            ax.fill_betweenx(s[y], s["band"][0], s["band"][1], alpha=0.25, **kw)
+        ax.plot(s[x], s[y], s.get("style", "-"), label=s["label"], ms=3, **kw)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=10)
     ax.legend(fontsize=7)
     save(fig, path)
+
+
+def force_displacement(path, title, series):
+    """series: list of dict(label, disp_mm, force_N, style, color, band=(lo, hi) in mm or None)."""
+    _series(path, title, series, "disp_mm", "force_N", "clip displacement (mm)", "cord force (N)")
 
 
 def shear_plot(path, title, series):
     """Aggregate torque (N m) against effective shear angle (deg)."""
-    fig, ax = plt.subplots(figsize=(5, 3.6))
-    for s in series:
-        kw = {"color": s["color"]} if s.get("color") else {}
-        ax.plot(s["angle_deg"], s["torque_Nm"], s.get("style", "-"), label=s["label"], ms=3, **kw)
-    ax.set_xlabel("effective shear angle (deg)")
-    ax.set_ylabel("aggregate torque (N m)")
-    ax.set_title(title, fontsize=10)
-    ax.legend(fontsize=7)
-    save(fig, path)
+    _series(path, title, series, "angle_deg", "torque_Nm", "effective shear angle (deg)", "aggregate torque (N m)")
 
 
 def profiles(path, title, series):
