@@ -95,3 +95,29 @@ def test_posterior_coverage_over_20_seeded_datasets(tmp_path):
             print(f"seed {seed} {c}: truth {t:.1f} fit {r['value']:.1f} 90% [{r['ci90'][0]:.1f}, {r['ci90'][1]:.1f}]")
     print("coverage:", hits)
     assert all(h >= 15 for h in hits.values()), hits
+
+
+def test_fit_from_sparse_markers_with_gaps(tmp_path):
+    """The same fit from 3D markers (a few dozen points, some missed in some frames) instead of a
+    tracked mesh: the geometry seam a marker-based capture (or a user's markers) plugs into."""
+    from ddsim.io import Markers, read_bundle, write_bundle
+    w = world({"synthetic": "stvk_linear"}, seed=8, noise=False, divisions=10)
+    paths = []
+    rng = np.random.default_rng(0)
+    for p in capture_all(tmp_path / "tracked", w):
+        b = read_bundle(p)
+        ok = np.flatnonzero(b.tracked.confidence.min(0) > 0)
+        pick = rng.choice(ok, size=40, replace=False)
+        obs = b.tracked.positions[:, pick].copy()
+        obs[rng.random(obs.shape[:2]) < 0.15] = np.nan          # markers missed in some frames
+        b.tracked, b.markers = None, Markers(b.rest_uv[pick], obs, [f"m{i}" for i in range(40)])
+        out = tmp_path / "markers" / b.experiment["name"]
+        write_bundle(out, b)
+        paths.append(str(out))
+    doc, _ = fit(tmp_path, paths, max_knots=1, posterior={"walkers": 16, "steps": 100, "burn": 50})
+    truth = truth_curves(w)
+    for c in ("stretch_warp", "stretch_weft"):
+        r = doc["reference"][c]
+        t = float(truth[c](np.array([r["at"]]))[0])
+        print(f"{c}: fit {r['fit']:.1f} truth {t:.1f}")
+        assert abs(r["fit"] - t) <= 0.02 * t
