@@ -103,9 +103,11 @@ def error_map(path, title, uv, tris, err_mm_by_model):
 
 
 def table(path, title, header, rows):
-    fig, ax = plt.subplots(figsize=(1.6 * len(header), 0.45 * (len(rows) + 2)))
+    fig, ax = plt.subplots(figsize=(1.6 * len(header) + 1.2, 0.45 * (len(rows) + 2)))
     ax.axis("off")
-    tb = ax.table(cellText=rows, colLabels=header, loc="center", cellLoc="center")
+    first = 0.34
+    widths = [first] + [(1 - first) / (len(header) - 1)] * (len(header) - 1)
+    tb = ax.table(cellText=rows, colLabels=header, loc="center", cellLoc="center", colWidths=widths)
     tb.auto_set_font_size(False)
     tb.set_fontsize(8)
     tb.scale(1, 1.3)
