@@ -17,12 +17,11 @@ from ddsim.cloth.experiment import initial_positions
 from ddsim.solve import factorize
 
 
-def linearize(problem, jac_curves=None):
+def linearize(problem):
     """Per-frame blocks at the current fit: residual r, Jacobian G (dq), cord columns U, tensions."""
     vals = problem.values
     frames, cords_all = [], []
     for ei, e in enumerate(problem.experiments):
-        model = e.scene.model.with_curves(problem.curves, vals)
         for k in sorted(e.cords):
             for c in range(len(e.cords[k])):
                 cords_all.append((ei, k, c))

@@ -148,7 +148,7 @@ def _warp_frame(uv, warp_angle):
     return uv @ np.array([[c, -s], [s, c]])       # rotate by -warp_angle: warp -> u
 
 
-def _hinge_terms(mesh, uvw, areas, tri_of_hinge_area):
+def _hinge_terms(mesh, uvw, tri_of_hinge_area):
     """Discrete shells (Grinspun et al. 2003; notes ch. 5): W = sum_e k (theta_e - theta_e0)^2 |e| / h_e,
     h_e a third of the mean height of the edge's triangles. The stiffness curve is a function of the
     hinge curvature kappa_e = theta_e / d_e (d_e = 2 (A0 + A1) / (3 |e|), the distance between the
@@ -190,7 +190,7 @@ def build_model(name: str, mesh: ClothMesh, warp_angle: float = 0.0, curves=None
         terms += [Term("stretch_warp", tris, areas, mu), Term("stretch_weft", tris, areas, mv),
                   Term("shear", tris, areas, ms)]
         tri_area = _hinge_area_lookup(mesh, areas)
-        terms += _hinge_terms(mesh, uvw, areas, tri_area)
+        terms += _hinge_terms(mesh, uvw, tri_area)
     else:
         terms += _spring_terms(mesh, warp_angle)
 
