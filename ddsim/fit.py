@@ -443,52 +443,67 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
     result, exps = fit_model(fitb, model_name, cfg.get("divisions", 12), cfg.get("max_knots", 3),
                              cfg.get("max_iter", 40), _frame_step(cfg, fitb))
     t_post = time.time()
-    # posterior over every curve's control points, on every fitting experiment
     curves = {c: StiffnessCurve(result["parameters"][c]["knots"]) for c in CURVES}
     values = {c: np.asarray(result["parameters"][c]["values"]) for c in CURVES}
-    fitted = [c for (stage, free, _), s in zip(STAGES, result["stages"]) if not s.get("skipped") for c in free]
-    prob = Problem(exps, curves, values, tuple(fitted))
-    frames, cords, shifted = linearize(prob)
     noise = {k: max(float(b.noise.get(k, 0.0)) for b in fitb) for k in ("position_m", "force_rel", "force_offset_N")}
-    nq_model = len(prob.pack())
-    q_fit = np.concatenate([prob.pack(), np.zeros(3 * len(shifted))])   # + translations (m)
-    lb, ub = _bounds(prob, prob.pack(), np.inf)
-    lb, ub = np.concatenate([lb, np.full(3 * len(shifted), -0.01)]), np.concatenate([ub, np.full(3 * len(shifted), 0.01)])
-    sig0 = []
-    for ei in range(len(exps)):
-        r = np.concatenate([fr["r"] for fr in frames if fr["exp"] == ei])
-        sig0.append(max(float(np.sqrt(np.mean(r ** 2))), 1e-7))
-    post = LinearPosterior(frames, len(exps), q_fit, (lb, ub), noise["force_rel"], noise["force_offset_N"])
     pc = cfg.get("posterior", {})
-    log(f"{model_name}: sampling posterior ({post.ndim} parameters)")
-    chain, logp, acc = sample(post, np.asarray(sig0), int(cfg.get("seed", 0)), pc.get("walkers", 32),
-                              pc.get("steps", 1200), pc.get("burn", 400))
-    slices, i = {}, 0
-    for c in prob.free:
-        slices[c] = slice(i, i + curves[c].n)
-        i += curves[c].n
-    by_curve = {}
-    for stage, free, types in STAGES:
+    cache = {}
+    # one posterior block per stage, as the fit is incremental: a stage's model error (coarse-grid
+    # bending, say) must not move the curves another stage determined
+    chains_q, chains, logp, names, slices, by_curve, sig_all, accs = [], [], 0.0, [], {}, {}, {}, []
+    col = 0
+    for si, (stage, free, types) in enumerate(STAGES):
         sel = [e for e in exps if e.type in types]
+        if not sel or result["stages"][si].get("skipped"):
+            continue
+        prob = Problem(sel, curves, values, free, cache)
+        frames, cords, shifted = linearize(prob)
+        nq = len(prob.pack())
+        q_fit = np.concatenate([prob.pack(), np.zeros(3 * len(shifted))])   # + translations (m)
+        lb, ub = _bounds(prob, prob.pack(), np.inf)
+        lb = np.concatenate([lb, np.full(3 * len(shifted), -0.01)])
+        ub = np.concatenate([ub, np.full(3 * len(shifted), 0.01)])
+        sig0 = [max(float(np.sqrt(np.mean(np.concatenate([fr["r"] for fr in frames if fr["exp"] == ei]) ** 2))), 1e-7)
+                for ei in range(len(sel))]
+        post = LinearPosterior(frames, len(sel), q_fit, (lb, ub), noise["force_rel"], noise["force_offset_N"])
+        log(f"{model_name}: sampling the {stage} posterior ({post.ndim} parameters)")
+        chain, lp, acc = sample(post, np.asarray(sig0), int(cfg.get("seed", 0)) + si, pc.get("walkers", 32),
+                                pc.get("steps", 1200), pc.get("burn", 400))
+        n = min([len(chain)] + [len(c) for c in chains])
+        chains, chains_q = [c[:n] for c in chains], [c[:n] for c in chains_q]
+        chain, lp = chain[:n], lp[:n]
+        chains.append(chain)
+        chains_q.append(chain[:, :nq])
+        logp = logp + lp if np.ndim(logp) else lp
+        accs.append(acc)
+        i = 0
         for c in free:
-            if sel and c in prob.free:
-                by_curve[c] = Problem(sel, curves, values, (c,), prob.cache)
-    ref, bands = references(model_name, prob, chain[:, :nq_model], slices, by_curve)
+            slices[c] = slice(col + i, col + i + curves[c].n)
+            by_curve[c] = Problem(sel, curves, values, (c,), cache)
+            i += curves[c].n
+        col += nq
+        names += ([f"log_{c}_{j}" for c in free for j in range(curves[c].n)]
+                  + [f"offset_{m}_{a}" for m in shifted for a in "xyz"]
+                  + [f"log_sigma_{e.name}" for e in sel]
+                  + [f"bias_{sel[ei].name}_{k}_{c}" for ei, k, c in cords][:post.nb])
+        sig_all.update({e.name: s for e, s in zip(sel, sig0)})
+        _band_plots(plots_dir, model_name, sel, frames, chain[:, :nq], q_fit[:nq])
+    chain_q = np.hstack(chains_q)
+    chain = np.hstack(chains)
+    prob = Problem(exps, curves, values, tuple(slices), cache)
+    ref, bands = references(model_name, prob, chain_q, slices, by_curve)
     # errors on the fitting experiments at the fit
     errors = {}
     for e in exps:
         model = e.scene.model.with_curves(curves, values)
         errors[e.name], _ = experiment_errors(e, model, prob.cache)
-    names = ([f"log_{c}_{j}" for c in prob.free for j in range(curves[c].n)]
-             + [f"offset_{n}_{a}" for n in shifted for a in "xyz"]
-             + [f"log_sigma_{e.name}" for e in exps] + [f"bias_{exps[ei].name}_{k}_{c}" for ei, k, c in cords][:post.nb])
     result.update({"specimen": specimen, "reference": ref, "errors": errors,
                    "posterior": {"method": "emcee on the forward model linearized at the fit",
-                                 "acceptance": acc, "samples": int(len(chain)), "seconds": time.time() - t_post,
-                                 "sigma_fit_m": {e.name: s for e, s in zip(exps, sig0)}},
+                                 "blocks": "one per stage (stretch, shear, bend)",
+                                 "acceptance": float(np.mean(accs)), "samples": int(len(chain)),
+                                 "seconds": time.time() - t_post, "sigma_fit_m": sig_all},
                    "noise": noise})
     plots.stiffness_curves(os.path.join(plots_dir, f"{model_name}_stiffness.png"), model_name, bands)
-    _band_plots(plots_dir, model_name, exps, frames, chain[:, :nq_model], q_fit[:nq_model])
     result["offsets_m"] = {e.name: e.offset.tolist() for e in exps if e.translation_invariant}
     write_posterior(posterior_out, chain, names, logp)
     write_fit(out, result)
