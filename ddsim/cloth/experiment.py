@@ -75,10 +75,21 @@ def fitting_mesh(bundle, divisions: int) -> ClothMesh:
 
 
 def _clip_edge(bundle, clip, a, near):
-    """Inner edge of a bar clip along axis a: its last clamped vertex (the rest mesh is what was
-    clamped; a coarser grid line placed there clamps the same strip)."""
+    """Inner edge of a bar clip along axis a. On a mesh whose clamped edge is jagged (part of a second
+    row held), the deepest held vertex clamps too much (stiffness about 3% low at 16 world divisions)
+    and the mean of the held vertices bordering free ones too little (3% high)."""
+    held = np.zeros(len(bundle.rest_uv), bool)
+    held[clip.vertices] = True
+    tri = bundle.triangles
+    mixed = tri[held[tri].any(1) & ~held[tri].all(1)]
+    border = np.unique(mixed[held[mixed]])
     inside = bundle.rest_uv[clip.vertices, a]
-    return inside.max() if near else inside.min()
+    deepest = inside.max() if near else inside.min()
+    if border.size == 0:
+        return deepest
+    # the held material ends between the mean border and the deepest held vertex (at a straight
+    # edge both coincide); measured on jittered meshes, their midpoint gives the free length
+    return float(0.5 * (bundle.rest_uv[border, a].mean() + deepest))
 
 
 def _clip_vertices(mesh, bundle, clip, spacing):
@@ -92,6 +103,13 @@ def _clip_vertices(mesh, bundle, clip, spacing):
     else:
         tol = 1e-3 * spacing          # the grid has lines on the clip's edges
         lo, hi = uv.min(0) - tol, uv.max(0) + tol
+        a = int(np.argmin(np.ptp(uv, axis=0) / np.ptp(bundle.rest_uv, axis=0)))
+        near = uv[:, a].mean() < bundle.rest_uv[:, a].mean()
+        edge = _clip_edge(bundle, clip, a, near)
+        if near:
+            hi[a] = edge + tol
+        else:
+            lo[a] = edge - tol
         inside = np.all((mesh.uv >= lo) & (mesh.uv <= hi), axis=1)
     ids = np.flatnonzero(inside)
     if ids.size == 0:
