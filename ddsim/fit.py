@@ -39,6 +39,12 @@ class Problem:
     cache: dict = field(default_factory=dict)
     n_evals: int = 0
 
+    def forget(self):
+        """Drop this problem's cached frames (the cache may hold other stages' too)."""
+        for e in self.experiments:
+            for f in range(e.n_frames):
+                self.cache.pop((e.name, f), None)
+
     def unpack(self, q):
         vals, i = dict(self.values), 0
         for c in self.free:
@@ -244,13 +250,13 @@ def scale_search(problem: Problem, factors=(0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0
     base = problem.pack()
     best = (np.inf, 0.0)
     for f in factors:
-        problem.cache.clear()
+        problem.forget()
         try:
             r, _ = problem.evaluate(base + np.log(f), jacobian=False)
         except SolveError:
             continue
         best = min(best, (float(r @ r), np.log(f)))
-    problem.cache.clear()
+    problem.forget()
     problem.values = problem.unpack(base + best[1])
     return float(np.exp(best[1])), best[0]
 
@@ -316,7 +322,7 @@ def fit_stage(problem: Problem, max_knots=3, max_iter=40):
                 log(f"  knot at {cand:.4g} in {c}: cost {cost:.4g}")
             else:
                 problem.curves, problem.values, cost = old
-                problem.cache.clear()
+                problem.forget()
     return cost, history
 
 
@@ -328,6 +334,7 @@ def fit_model(bundles, model_name, divisions=12, max_knots=3, max_iter=40, frame
     curves = {c: StiffnessCurve([0.0]) for c in CURVES}
     values = {k: np.asarray(v, float) for k, v in default_values(model_name).items()}
     stages = []
+    cache = {}                      # converged frames, shared so that later solves start from them
     for stage, free, types in STAGES:
         sel = [e for e in exps if e.type in types]
         if not sel:
@@ -335,8 +342,9 @@ def fit_model(bundles, model_name, divisions=12, max_knots=3, max_iter=40, frame
             stages.append({"stage": stage, "experiments": [], "skipped": True})
             continue
         log(f"{model_name}: stage {stage} on {', '.join(e.name for e in sel)}")
-        p = Problem(sel, curves, values, free)
+        p = Problem(sel, curves, values, free, cache)
         cost, hist = fit_stage(p, max_knots, max_iter)
+        p.evaluate(p.pack(), jacobian=False)      # leave the cache at the fitted parameters
         curves, values = p.curves, p.values
         stages.append({"stage": stage, "experiments": [e.name for e in sel], "cost": cost,
                        "evaluations": p.n_evals, "history": hist})
@@ -346,7 +354,7 @@ def fit_model(bundles, model_name, divisions=12, max_knots=3, max_iter=40, frame
                   "units": UNITS_SPRING_BEND if (model_name == "spring" and c.startswith("bend")) else UNITS[c]}
               for c in CURVES}
     return {"model": model_name, "parameters": params, "fit_seconds": seconds, "stages": stages,
-            "divisions": divisions}, exps
+            "divisions": divisions}, exps, cache
 
 
 def model_from_fit(fit, mesh, warp_angle=0.0):
@@ -440,14 +448,13 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
     if not fitb:
         raise ValueError(f"no fitting experiment among {', '.join(map(str, bundle_paths))} (experiment.role 'fit')")
     specimen = fitb[0].specimen["name"]
-    result, exps = fit_model(fitb, model_name, cfg.get("divisions", 12), cfg.get("max_knots", 3),
+    result, exps, cache = fit_model(fitb, model_name, cfg.get("divisions", 12), cfg.get("max_knots", 3),
                              cfg.get("max_iter", 40), _frame_step(cfg, fitb))
     t_post = time.time()
     curves = {c: StiffnessCurve(result["parameters"][c]["knots"]) for c in CURVES}
     values = {c: np.asarray(result["parameters"][c]["values"]) for c in CURVES}
     noise = {k: max(float(b.noise.get(k, 0.0)) for b in fitb) for k in ("position_m", "force_rel", "force_offset_N")}
     pc = cfg.get("posterior", {})
-    cache = {}
     # one posterior block per stage, as the fit is incremental: a stage's model error (coarse-grid
     # bending, say) must not move the curves another stage determined
     chains_q, chains, logp, names, slices, by_curve, sig_all, accs = [], [], 0.0, [], {}, {}, {}, []
