@@ -457,7 +457,7 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
     pc = cfg.get("posterior", {})
     # one posterior block per stage, as the fit is incremental: a stage's model error (coarse-grid
     # bending, say) must not move the curves another stage determined
-    chains_q, chains, logp, names, slices, by_curve, sig_all, accs = [], [], 0.0, [], {}, {}, {}, []
+    chains_q, chains, logps, names, slices, by_curve, sig_all, accs = [], [], [], [], {}, {}, {}, []
     col = 0
     for si, (stage, free, types) in enumerate(STAGES):
         sel = [e for e in exps if e.type in types]
@@ -476,12 +476,9 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
         log(f"{model_name}: sampling the {stage} posterior ({post.ndim} parameters)")
         chain, lp, acc = sample(post, np.asarray(sig0), int(cfg.get("seed", 0)) + si, pc.get("walkers", 32),
                                 pc.get("steps", 1200), pc.get("burn", 400))
-        n = min([len(chain)] + [len(c) for c in chains])
-        chains, chains_q = [c[:n] for c in chains], [c[:n] for c in chains_q]
-        chain, lp = chain[:n], lp[:n]
         chains.append(chain)
         chains_q.append(chain[:, :nq])
-        logp = logp + lp if np.ndim(logp) else lp
+        logps.append(lp)
         accs.append(acc)
         i = 0
         for c in free:
@@ -495,8 +492,11 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
                   + [f"bias_{sel[ei].name}_{k}_{c}" for ei, k, c in cords][:post.nb])
         sig_all.update({e.name: s for e, s in zip(sel, sig0)})
         _band_plots(plots_dir, model_name, sel, frames, chain[:, :nq], q_fit[:nq])
-    chain_q = np.hstack(chains_q)
-    chain = np.hstack(chains)
+    # blocks with more parameters ran more walkers: keep the common number of samples
+    n = min(len(c) for c in chains)
+    chain_q = np.hstack([c[:n] for c in chains_q])
+    chain = np.hstack([c[:n] for c in chains])
+    logp = np.sum([lp[:n] for lp in logps], axis=0)
     prob = Problem(exps, curves, values, tuple(slices), cache)
     ref, bands = references(model_name, prob, chain_q, slices, by_curve)
     # errors on the fitting experiments at the fit
