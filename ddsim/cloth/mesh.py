@@ -31,16 +31,21 @@ class ClothMesh:
         e = np.sort(self.triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
         return np.unique(e, axis=0)
 
-    def hinges(self) -> np.ndarray:
-        """Interior edges as (i, j, k, l): edge (i, j), opposite vertex k in one triangle, l in the other."""
+    def hinges(self, with_triangles: bool = False):
+        """Interior edges as (i, j, k, l): edge (i, j), opposite vertex k in one triangle, l in the other.
+        With `with_triangles`, also the (n, 2) indices of those two triangles."""
         t = self.triangles
         half = np.concatenate([t[:, [0, 1, 2]], t[:, [1, 2, 0]], t[:, [2, 0, 1]]])
+        owner = np.tile(np.arange(len(t)), 3)
         key = np.sort(half[:, :2], axis=1)
         order = np.lexsort((key[:, 1], key[:, 0]))
-        key, half = key[order], half[order]
+        key, half, owner = key[order], half[order], owner[order]
         same = np.all(key[1:] == key[:-1], axis=1)
         a, b = half[:-1][same], half[1:][same]
-        return np.column_stack([a[:, 0], a[:, 1], a[:, 2], b[:, 2]])
+        h = np.column_stack([a[:, 0], a[:, 1], a[:, 2], b[:, 2]])
+        if with_triangles:
+            return h, np.column_stack([owner[:-1][same], owner[1:][same]])
+        return h
 
     def boundary_vertices(self) -> np.ndarray:
         e = np.sort(self.triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)

@@ -148,15 +148,15 @@ def _warp_frame(uv, warp_angle):
     return uv @ np.array([[c, -s], [s, c]])       # rotate by -warp_angle: warp -> u
 
 
-def _hinge_terms(mesh, uvw, tri_of_hinge_area):
+def _hinge_terms(mesh, uvw, areas):
     """Discrete shells (Grinspun et al. 2003; notes ch. 5): W = sum_e k (theta_e - theta_e0)^2 |e| / h_e,
     h_e a third of the mean height of the edge's triangles. The stiffness curve is a function of the
     hinge curvature kappa_e = theta_e / d_e (d_e = 2 (A0 + A1) / (3 |e|), the distance between the
     triangles' centroids), which unlike theta does not change with the mesh resolution."""
-    hinges = mesh.hinges()
+    hinges, pair = mesh.hinges(with_triangles=True)
     e = uvw[hinges[:, 1]] - uvw[hinges[:, 0]]
     le2 = np.einsum("ni,ni->n", e, e)
-    a01 = tri_of_hinge_area(hinges)
+    a01 = areas[pair].sum(1)
     d = 2.0 * a01 / (3.0 * np.sqrt(le2))
     # constant k: k theta^2 |e|/h_e = 2 Psi(theta) * 3|e|^2/(A0+A1) = w Psi(kappa) with w below
     w = 2.0 * 3.0 * le2 / a01 * d ** 2
@@ -189,29 +189,13 @@ def build_model(name: str, mesh: ClothMesh, warp_angle: float = 0.0, curves=None
         ms = lambda x: geo.green_shear(x, tris, beta)  # noqa: E731
         terms += [Term("stretch_warp", tris, areas, mu), Term("stretch_weft", tris, areas, mv),
                   Term("shear", tris, areas, ms)]
-        tri_area = _hinge_area_lookup(mesh, areas)
-        terms += _hinge_terms(mesh, uvw, tri_area)
+        terms += _hinge_terms(mesh, uvw, areas)
     else:
         terms += _spring_terms(mesh, warp_angle)
 
     curves = curves or {c: StiffnessCurve([0.0]) for c in CURVES}
     values = values or default_values(name)
     return ClothModel(name, mesh, terms, dict(curves), {k: np.asarray(v, float) for k, v in values.items()}, warp_angle)
-
-
-def _hinge_area_lookup(mesh, areas):
-    """Sum of the rest areas of the two triangles of each hinge."""
-    t = mesh.triangles
-    def f(hinges):
-        key = {}
-        for idx, tri in enumerate(t):
-            for a, b in ((0, 1), (1, 2), (2, 0)):
-                key.setdefault((min(tri[a], tri[b]), max(tri[a], tri[b])), []).append(idx)
-        out = np.empty(len(hinges))
-        for n, (i, j, _, _) in enumerate(hinges):
-            out[n] = areas[key[(min(i, j), max(i, j))]].sum()
-        return out
-    return f
 
 
 def _spring_terms(mesh, warp_angle):
