@@ -37,6 +37,23 @@ class Cord:
 
 
 @dataclass
+class Probe:
+    """A contact probe (solid specimens): a rigid disc of `radius_m` at the tip of a shaft.
+
+    tip[f] is the disc centre and axis[f] the unit shaft axis pointing into the specimen, both
+    from the two shaft markers; force_N[f] is the calibrated axial force on the specimen (N),
+    from the raw sensor reading `reading[f]` through the calibration table (reading -> N)."""
+    name: str
+    radius_m: float
+    tip: np.ndarray                 # (T, 3) m
+    axis: np.ndarray                # (T, 3) unit, into the specimen
+    force_N: np.ndarray             # (T,) N, along axis
+    reading: np.ndarray | None = None           # (T,) raw sensor reading (sensor units, see meta)
+    calibration: np.ndarray | None = None       # (K, 2) rows (reading, force N), increasing
+    shaft_markers: np.ndarray | None = None     # (T, 2, 3) the two observed shaft markers (m)
+
+
+@dataclass
 class Support:
     """A rigid plane the specimen rests on; `edge_point`/`edge_normal` bound it (a table edge)."""
     type: str                       # "plane"
@@ -44,6 +61,7 @@ class Support:
     normal: np.ndarray              # (3,) unit, pointing out of the support
     edge_point: np.ndarray | None = None   # support exists where (x - edge_point) . edge_normal <= 0
     edge_normal: np.ndarray | None = None
+    mode: str = "contact"           # "contact" (one-sided), "sliding" (bilateral, frictionless), "fixed" (glued)
 
 
 @dataclass
@@ -61,13 +79,14 @@ class Markers:
     names: list[str] = field(default_factory=list)
     plane_origin: np.ndarray | None = None   # (3,) for 2D observations
     plane_axes: np.ndarray | None = None     # (2, 3) orthonormal rows for 2D observations
+    rest_xyz: np.ndarray | None = None       # (M, 3) rest positions in the world (solids; cloth uses rest_uv)
 
 
 @dataclass
 class Bundle:
     specimen: dict                  # name, kind ("cloth"|"solid"), warp_angle_rad, areal_density_kg_m2, thickness_m
     experiment: dict                # name, type, role ("fit"|"validation"), direction, description
-    rest_uv: np.ndarray             # (V, 2) material coordinates (m); warp at warp_angle_rad from u
+    rest_uv: np.ndarray | None      # (V, 2) material coordinates (m); warp at warp_angle_rad from u (cloth; None for solids)
     rest_xyz: np.ndarray            # (V, 3) rest placement in the world at mounting (m)
     triangles: np.ndarray           # (F, 3) int
     time_s: np.ndarray              # (T,)
@@ -78,6 +97,8 @@ class Bundle:
     supports: list[Support] = field(default_factory=list)
     tracked: Tracked | None = None
     markers: Markers | None = None
+    probes: list[Probe] = field(default_factory=list)   # solids: force probes
+    tetrahedra: np.ndarray | None = None    # (E, 4) int, optional volume mesh over rest_xyz (solids)
     frame_labels: list[str] | None = None   # optional per-frame tags, e.g. "load"/"unload"
     units: dict = field(default_factory=lambda: dict(UNITS))
     meta: dict = field(default_factory=dict)  # free-form provenance (source, software version)
