@@ -1,0 +1,439 @@
+"""Stage `diagnose`: what the simulation gets wrong, why, the extended model and its gain.
+
+1. Fit the baseline (robust loss: Huber, samples it down-weights are reported; force-stream
+   spikes are repaired and reported, never taken for a cause).
+2. Residuals of the baseline on every experiment, against time, loading phase, strain and
+   place on the specimen (plots).
+3. For each candidate cause (ddsim.diagnose.candidates) not covered by the model: a score
+   (Lagrange multiplier) statistic of its extension on the residuals; the candidates above the
+   threshold are fitted and compared by held-out error, cross-validated over blocks of frames
+   (cycles, overhangs) that the fit did not see, and by BIC. A cause is kept only when the
+   held-out gain is significant against the noise; the loop repeats greedily.
+4. Held-out error before and after (mm; N where cords measure force), with a bootstrap
+   interval, and the fit cost of each extension.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+from ddsim.cloth.experiment import build_experiment
+from ddsim.cloth.models import build_model
+from ddsim.diagnose import candidates as cand
+from ddsim.diagnose.fitting import Data, evaluate, levenberg_marquardt, log, score_statistic
+from ddsim.diagnose.model import Spec, baseline_spec, patch_field, scaled_model, sigma, streams_for
+from ddsim.solve import factorize
+
+STAGES = (("stretch", ("stretch_warp", "stretch_weft"), ("stretch",)),
+          ("shear", ("shear",), ("shear",)),
+          ("bend", ("bend_warp", "bend_weft"), ("bend",)))
+
+DEFAULTS = {
+    "baseline": {"model": "stvk", "isotropic": True, "bending_isotropic": True},
+    "divisions": 8, "frames_per_experiment": 0, "folds": 3, "alpha": 1e-3, "min_gain": 0.15, "z": 3.0,
+    "max_findings": 3, "max_candidates": 3, "patch_radius_m": [0.015, 0.025], "patch_grid": 9,
+    "max_iter": 12, "bootstrap": 400, "seed": 0,
+}
+
+
+def settings(cfg):
+    out = dict(DEFAULTS)
+    out.update({k: v for k, v in (cfg or {}).items() if k != "baseline"})
+    out["baseline"] = {**DEFAULTS["baseline"], **(cfg or {}).get("baseline", {})}
+    return out
+
+
+# --- data ---------------------------------------------------------------------------------------
+
+def frame_step(n_frames, wanted):
+    return 1 if not wanted or wanted >= n_frames else max(1, int(np.ceil((n_frames - 1) / (wanted - 1))))
+
+
+def prepare(bundles, opts):
+    base = opts["baseline"]["model"]
+    repairs, exps, streams = [], [], {}
+    for b in bundles:
+        if b.experiment.get("role", "fit") != "fit":
+            continue
+        e = build_experiment(b, lambda mesh, warp: build_model(base, mesh, warp), opts["divisions"],
+                             frame_step(b.n_frames, opts["frames_per_experiment"]))
+        exps.append(e)
+        streams[e.name] = streams_for(e, b)
+    return Data(exps, streams), repairs
+
+
+def folds(data, k):
+    """Fold of each frame: contiguous blocks (a stretch experiment's cycles, a bend's overhangs)."""
+    out = {}
+    for e in data.exps:
+        n = e.n_frames
+        out[e.name] = np.minimum((np.arange(n) * k) // max(n, 1), k - 1)
+    return out
+
+
+# --- fitting ------------------------------------------------------------------------------------
+
+def _subset(data, types):
+    return Data([e for e in data.exps if e.type in types], data.streams, data.cache)
+
+
+def _indices(spec, curves):
+    idx, i = [], 0
+    for kind, key, n in spec.layout():
+        if kind == "curve" and key in curves:
+            idx += list(range(i, i + n))
+        i += n
+    return idx
+
+
+def fit_baseline(data, spec, opts):
+    """Stage by stage (stretch, shear, bending; notes ch. 5), each from a coarse scale search,
+    then all parameters together, with the Huber loss."""
+    for stage, curves, types in STAGES:
+        sub = _subset(data, types)
+        free = [c for c in curves if c in spec.free_curves]
+        if not sub.exps or not free:
+            continue
+        idx = _indices(spec, free)
+        fixed = [i for i in range(len(spec.pack())) if i not in idx]
+        q0 = spec.pack()
+        best = (np.inf, 0.0)
+        for f in (0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0):
+            q = q0.copy()
+            q[idx] += np.log(f)
+            sub.cache.clear()
+            ev = evaluate(sub, spec.unpack(q), sub.masks(), jacobian=False)
+            if ev is not None:
+                best = min(best, (float(ev.r @ ev.r), np.log(f)))
+        q0[idx] += best[1]
+        sub.cache.clear()
+        spec, cost, _, _, it = levenberg_marquardt(sub, spec.unpack(q0), sub.masks(), max_iter=opts["max_iter"],
+                                                   fixed=fixed)
+        log(f"baseline {stage}: cost {cost:.4g} after {it} iterations")
+    return refit(data, spec, data.masks(), opts)
+
+
+def refit(data, spec, masks, opts, weights=None, robust=True):
+    spec, cost, w, ev, it = levenberg_marquardt(data, spec, masks, weights=weights, max_iter=opts["max_iter"],
+                                                robust=robust)
+    return spec, cost, w, ev
+
+
+# --- screening ----------------------------------------------------------------------------------
+
+def patch_scan(data, spec, ev, weights, opts):
+    """Score statistic of a stiffer/softer disc at each centre of a grid over the specimen and each
+    radius: one Jacobian column per centre from the fitted frames (one factorization per frame)."""
+    e0 = data.exps[0]
+    lo, hi = e0.scene.model.mesh.uv.min(0), e0.scene.model.mesh.uv.max(0)
+    g = int(opts["patch_grid"])
+    cu, cv = np.meshgrid(np.linspace(lo[0], hi[0], g), np.linspace(lo[1], hi[1], g), indexing="ij")
+    centres = np.column_stack([cu.ravel(), cv.ravel()])
+    radii = [float(r) for r in np.atleast_1d(opts["patch_radius_m"])]
+    blocks = []
+    for e in data.exps:
+        sim = ev.sims[e.name]
+        W = np.where(e.weight > 0, e.weight, 0.0) / sigma(e) ** 2 * weights[e.name]
+        m = scaled_model(e.scene.model, spec)
+        mem = [t for t in m.terms if t.curve in cand.MEMBRANE]
+        for f, x in enumerate(sim.xs):
+            bc = e.frames[f]
+            from ddsim.diagnose.model import Extended, frame_bc
+            st = data.streams[e.name]
+            bcf = frame_bc(e, st, f, spec)
+            lu = factorize(e.scene.reduced_hessian(x, bcf, Extended(m, spec, h=float(st.dahl[f]))))
+            cols = []
+            for r in radii:
+                for c in centres:
+                    terms = [t.__class__(t.curve, t.elems, t.weight * patch_field(m.mesh.uv[t.elems].mean(1), c, r),
+                                         t.measure, t.rest) for t in mem]
+                    from ddsim.cloth.models import ClothModel
+                    bm = ClothModel(m.name, m.mesh, terms, m.curves, m.values, m.warp_angle, m._pattern)
+                    cols.append(bm.energy(x, hessian=False)[1])
+            C = -(e.scene.Bt @ np.column_stack(cols))
+            dy = lu.solve(C)
+            dx = np.asarray(e.scene.B @ dy).reshape(len(x), -1)
+            dp = (e.S @ dx).reshape(e.S.shape[0], 3, -1)
+            if e.proj is not None:
+                dp = np.einsum("dk,pkq->pdq", e.proj[1], dp)
+            sw = np.sqrt(W[f])[:, None, None]
+            blocks.append((np.where((e.weight[f] > 0)[:, None, None], dp, 0.0) * sw).reshape(-1, dp.shape[-1]))
+            del bc
+    Jp = np.concatenate(blocks)
+    Jb = ev.J
+    Qb, _ = np.linalg.qr(Jb)
+    P = Jp - Qb @ (Qb.T @ Jp)
+    r = ev.r - Qb @ (Qb.T @ ev.r)
+    s2 = float(r @ r) / max(len(r) - Jb.shape[1], 1)
+    num = (P.T @ r) ** 2
+    den = np.maximum(np.einsum("ij,ij->j", P, P), 1e-300)
+    lm = num / den / s2
+    k = int(np.argmax(lm))
+    ri, ci = divmod(k, len(centres))
+    return {"statistic": float(lm[k]), "center": centres[ci].tolist(), "radius": radii[ri], "n_tests": int(len(lm)),
+            "map": lm.reshape(len(radii), g, g).tolist()}
+
+
+def screen(data, spec, ev_cur, weights, opts, done):
+    """Score statistic, dof and p-value of every applicable candidate not yet in the model."""
+    rows, exts = [], {}
+    covered = set(cand.covers(spec))
+    for cause in cand.CAUSES:
+        if cause in covered or cause in done:
+            continue
+        if cause == "heterogeneity":
+            scan = patch_scan(data, spec, ev_cur, weights, opts)
+            p = min(1.0, stats.chi2.sf(scan["statistic"], 1) * scan["n_tests"])     # Bonferroni over the scan
+            ext = spec.copy(patch={"amp": 0.0, "center": np.asarray(scan["center"]), "radius": scan["radius"]})
+            rows.append({"cause": cause, "statistic": scan["statistic"], "dof": 1, "p_value": float(p),
+                         "center_m": scan["center"], "radius_m": scan["radius"]})
+            exts[cause] = ext
+            continue
+        ext = cand.extend(cause, spec, data, ev_cur)
+        if ext is None:
+            continue
+        ev = evaluate(data, ext, data.masks(), weights)
+        if ev is None or ev.J is None:
+            continue
+        lm, k, _ = score_statistic_sets(ev, ev_cur)
+        if k == 0:
+            continue
+        rows.append({"cause": cause, "statistic": lm, "dof": k, "p_value": float(stats.chi2.sf(lm, k))})
+        exts[cause] = ext
+    rows.sort(key=lambda r: r["p_value"] if r["p_value"] > 0 else -r["statistic"] / r["dof"])
+    return rows, exts
+
+
+def score_statistic_sets(ev_ext, ev_cur):
+    """Score statistic of the extended model's extra directions beyond the current model's."""
+    Jc, Je, r = ev_cur.J, ev_ext.J, ev_cur.r
+    if Jc is None or Jc.shape[1] == 0:
+        return score_statistic(ev_ext, list(range(Je.shape[1])), 0)
+    Qc, _ = np.linalg.qr(Jc)
+    Pe = Je - Qc @ (Qc.T @ Je)
+    u, sv, _ = np.linalg.svd(Pe, full_matrices=False)
+    keep = sv > 1e-6 * max(np.linalg.norm(Je, axis=0).max(), 1e-300)
+    pr = r - Qc @ (Qc.T @ r)
+    s2 = float(pr @ pr) / max(len(r) - Jc.shape[1], 1)
+    proj = u[:, keep].T @ pr
+    return float(proj @ proj) / max(s2, 1e-300), int(keep.sum()), s2
+
+
+# --- cross-validation ---------------------------------------------------------------------------
+
+def heldout(data, spec, opts, weights, fold_of, label):
+    """Fit on all folds but one and predict it, for every fold: per held-out frame the weighted
+    whitened SSE, the raw errors (m) of the points kept by the robust fit, and the fit time."""
+    K = int(opts["folds"])
+    per_frame, dists, seconds = [], {}, 0.0
+    for k in range(K):
+        train = {n: fold_of[n] != k for n in fold_of}
+        test = {n: fold_of[n] == k for n in fold_of}
+        t0 = time.time()
+        try:
+            fitted, _, _, _ = refit(data, spec, train, opts, weights=weights, robust=False)
+        except RuntimeError as err:
+            log(f"  {label} fold {k}: fit failed ({err})")
+            return None
+        seconds += time.time() - t0
+        ev = evaluate(data, fitted, test, weights, jacobian=False)
+        if ev is None:
+            return None
+        for e in data.exps:
+            R = ev.per_exp[e.name]
+            W = np.where(e.weight > 0, e.weight, 0.0) * weights[e.name]
+            for f in np.flatnonzero(test[e.name]):
+                z = np.nan_to_num(R[f]) / sigma(e)
+                per_frame.append((e.name, int(f), float(np.sum(W[f] * np.sum(z ** 2, -1)))))
+                keep = W[f] >= 0.5
+                d = np.linalg.norm(np.nan_to_num(R[f]), axis=-1)[keep & (e.weight[f] > 0)]
+                dists.setdefault(e.name, []).append(d)
+    return {"frames": per_frame, "dist": {n: np.concatenate(v) for n, v in dists.items()}, "seconds": seconds}
+
+
+def _rms(dist, names):
+    d = np.concatenate([dist[n] for n in names if n in dist] or [np.zeros(0)])
+    return float(np.sqrt(np.mean(d ** 2))) if d.size else 0.0
+
+
+def compare(before, after, opts, rng):
+    """Held-out gain of `after` over `before`: RMS error ratio, paired z over frames, bootstrap CI."""
+    a = np.array([f[2] for f in before["frames"]])
+    b = np.array([f[2] for f in after["frames"]])
+    d = a - b
+    n = len(d)
+    z = float(d.mean() / (d.std(ddof=1) / np.sqrt(n))) if n > 1 and d.std() > 0 else 0.0
+    # the experiments the extension explains: those whose held-out error it changes noticeably
+    names = sorted({f[0] for f in before["frames"]})
+    change = {m: abs(sum(x[2] for x in before["frames"] if x[0] == m) - sum(x[2] for x in after["frames"] if x[0] == m))
+              for m in names}
+    top = max(change.values(), default=0.0)
+    affected = [m for m in names if change[m] >= 0.1 * top] if top > 0 else names
+    rms_a, rms_b = _rms(before["dist"], affected), _rms(after["dist"], affected)
+    all_a, all_b = _rms(before["dist"], names), _rms(after["dist"], names)
+    gain = float(1.0 - rms_b / rms_a) if rms_a > 0 else 0.0
+    sel = np.array([f[0] in affected for f in before["frames"]])
+    boots = []
+    idx = np.flatnonzero(sel)
+    for _ in range(int(opts["bootstrap"])):
+        i = rng.choice(idx, len(idx)) if len(idx) else idx
+        boots.append(1.0 - np.sqrt(b[i].sum() / max(a[i].sum(), 1e-300)))
+    lo, hi = np.percentile(boots, [5, 95]) if boots else (gain, gain)
+    return {"gain": gain, "z": z, "gain_ci90": [float(lo), float(hi)], "experiments": affected,
+            "before_mm": rms_a * 1e3, "after_mm": rms_b * 1e3,
+            "gain_all_experiments": float(1.0 - all_b / all_a) if all_a > 0 else 0.0,
+            "before_all_mm": all_a * 1e3, "after_all_mm": all_b * 1e3,
+            "per_experiment_mm": {m: [_rms(before["dist"], [m]) * 1e3, _rms(after["dist"], [m]) * 1e3] for m in names},
+            "before_whitened_sse": float(a.sum()), "after_whitened_sse": float(b.sum())}
+
+
+def bic(cost, n_obs, k):
+    return float(n_obs * np.log(max(cost, 1e-300) / n_obs) + k * np.log(n_obs))
+
+
+# --- the loop -----------------------------------------------------------------------------------
+
+@dataclass
+class Finding:
+    cause: str
+    spec: Spec
+    evidence: dict
+    before: dict
+    after: dict
+
+
+def diagnose(bundles, cfg=None, progress=True):
+    """Run the diagnosis on measurement bundles; returns the diagnosis dict (docs/formats.md)."""
+    opts = settings(cfg)
+    t_start = time.time()
+    data, repairs = prepare(bundles, opts)
+    if not data.exps:
+        raise ValueError("diagnose: no fitting experiment (role: fit) among the bundles")
+    b = opts["baseline"]
+    spec = baseline_spec(b["model"], b["isotropic"], b["bending_isotropic"])
+    baseline_covers = cand.covers(spec)
+    log(f"baseline {b['model']} (covers: {', '.join(baseline_covers) or 'nothing'}) on "
+        f"{', '.join(e.name for e in data.exps)}")
+    t0 = time.time()
+    spec, cost, weights, ev = fit_baseline(data, spec, opts)
+    baseline_seconds = time.time() - t0
+    baseline_spec_json = spec.to_json()
+    baseline_ev = ev
+    downweighted = []
+    for e in data.exps:
+        for f in np.flatnonzero(np.all(weights[e.name][:, e.weight.any(0)] == 0, axis=1) & e.weight.any(1)):
+            repairs.append({"experiment": e.name, "frame": int(e.frame_ids[f]),
+                            "reason": "every point far from the model: the frame's force reading is inconsistent "
+                                      "with its geometry (glitch); excluded"})
+        for f, p in zip(*np.nonzero((weights[e.name] < 0.5) & (e.weight > 0))):
+            downweighted.append({"experiment": e.name, "frame": int(e.frame_ids[f]), "point": int(p),
+                                 "weight": float(weights[e.name][f, p])})
+    fold_of = folds(data, int(opts["folds"]))
+    rng = np.random.default_rng(int(opts["seed"]))
+    n_obs = len(ev.r)
+    findings, rounds, done = [], [], set()
+    current_cv = heldout(data, spec, opts, weights, fold_of, "baseline")
+    first_cv = current_cv
+    while len(findings) < int(opts["max_findings"]):
+        ev_cur = evaluate(data, spec, data.masks(), weights)
+        rows, exts = screen(data, spec, ev_cur, weights, opts, done)
+        alpha = float(opts["alpha"])
+        tested = [r for r in rows if r["p_value"] < alpha][: int(opts["max_candidates"])]
+        log("screen: " + ", ".join(f"{r['cause']} {r['statistic']:.1f}/{r['dof']} (p={r['p_value']:.2g})"
+                                   for r in rows))
+        results = []
+        for r in tested:
+            cause = r["cause"]
+            t0 = time.time()
+            ext = exts[cause]
+            try:
+                fitted, cost_ext, _, ev_ext = refit(data, ext, data.masks(), opts, weights=weights, robust=False)
+            except RuntimeError as err:
+                log(f"  {cause}: fit failed ({err})")
+                continue
+            cv = heldout(data, fitted, opts, weights, fold_of, cause)
+            if cv is None or current_cv is None:
+                continue
+            cmp = compare(current_cv, cv, opts, rng)
+            k_cur, k_ext = len(spec.pack()), len(fitted.pack())
+            cost_cur = float(ev_cur.r @ ev_cur.r)
+            ev_bic = {"bic_before": bic(cost_cur, n_obs, k_cur), "bic_after": bic(cost_ext, n_obs, k_ext)}
+            ok = (cmp["gain"] >= float(opts["min_gain"]) and cmp["z"] >= float(opts["z"])
+                  and ev_bic["bic_after"] < ev_bic["bic_before"])
+            r.update({"tested": True, "heldout": cmp, **ev_bic, "significant": bool(ok), "threshold_p": alpha,
+                      "fit_seconds": time.time() - t0})
+            log(f"  {cause}: held-out {cmp['before_mm']:.3f} -> {cmp['after_mm']:.3f} mm (gain {cmp['gain']:.1%}, "
+                f"z {cmp['z']:.1f}), BIC {ev_bic['bic_before']:.1f} -> {ev_bic['bic_after']:.1f}: "
+                f"{'kept' if ok else 'rejected'}")
+            results.append((cmp["gain"] if ok else -np.inf, cause, fitted, cv, r))
+        rounds.append({"round": len(rounds) + 1, "candidates": rows, "alpha": alpha})
+        good = [x for x in results if np.isfinite(x[0])]
+        if not good:
+            break
+        good.sort(key=lambda x: -x[0])
+        _, cause, fitted, cv, r = good[0]
+        findings.append(Finding(cause, fitted, r, current_cv, cv))
+        done.add(cause)
+        spec, current_cv = fitted, cv
+    final_ev = evaluate(data, spec, data.masks(), weights, jacobian=False)
+    out = {
+        "specimen": bundles[0].specimen.get("name", ""),
+        "baseline": {"model": b["model"], "options": {"isotropic": b["isotropic"],
+                                                     "bending_isotropic": b["bending_isotropic"], "linear": True},
+                     "covers": baseline_covers, "parameters": baseline_spec_json, "fit_seconds": baseline_seconds},
+        "experiments": [e.name for e in data.exps],
+        "divisions": int(opts["divisions"]), "folds": int(opts["folds"]),
+        "robust": {"loss": "huber", "threshold_sigma": 3.0, "downweighted": downweighted[:500],
+                   "n_downweighted": len(downweighted), "force_repairs": repairs},
+        "findings": [_finding_json(f, data) for f in findings],
+        "result": "none" if not findings else [f.cause for f in findings],
+        "rounds": rounds,
+        "final_model": {"extends": [f.cause for f in findings], "parameters": spec.to_json()},
+        "heldout_error_mm": {"baseline": _rms(first_cv["dist"], list(first_cv["dist"])) * 1e3,
+                             "final": _rms(current_cv["dist"], list(current_cv["dist"])) * 1e3},
+        "seconds": time.time() - t_start,
+    }
+    return out, {"data": data, "baseline_ev": baseline_ev, "final_ev": final_ev, "weights": weights,
+                 "baseline_spec": baseline_spec_json, "spec": spec, "findings": findings}
+
+
+def _finding_json(f: Finding, data):
+    ev = f.evidence
+    cmp = ev["heldout"]
+    out = {"cause": f.cause,
+           "evidence": {"statistic": ev["statistic"], "dof": ev["dof"], "p_value": ev["p_value"],
+                        "threshold_p": ev["threshold_p"], "z": cmp["z"], "bic_before": ev["bic_before"],
+                        "bic_after": ev["bic_after"], "heldout_whitened_sse_before": cmp["before_whitened_sse"],
+                        "heldout_whitened_sse_after": cmp["after_whitened_sse"]},
+           "extended_model": {"adds": cand.DESCRIPTIONS[f.cause], "parameters": f.spec.to_json()},
+           "heldout_error_before": {"mm": cmp["before_mm"]},
+           "heldout_error_after": {"mm": cmp["after_mm"]},
+           "gain": cmp["gain"], "gain_ci90": cmp["gain_ci90"], "fit_seconds": ev["fit_seconds"]}
+    s = f.spec
+    if f.cause == "heterogeneity":
+        out["location"] = {"center_m": [float(c) for c in s.patch["center"]], "radius_m": float(s.patch["radius"]),
+                           "stiffness_factor": 1.0 + float(s.patch["amp"])}
+    if f.cause == "time_offset":
+        out["offset"] = {"seconds": float(s.time_offset)}
+    if f.cause == "force_sensor_offset":
+        out["offset"] = {"newton": {k: float(v) for k, v in s.bias.items()}}
+    return out
+
+
+def run(bundle_paths, cfg, out_json, out_md, plots_dir):
+    """Stage entry: bundles in; diagnosis json, markdown and plots out (ddsim diagnose)."""
+    from ddsim.diagnose.report import candidates_plot, markdown, residual_plots
+    from ddsim.io import read_bundle
+    from ddsim.io.diagnosis import write_diagnosis, write_text
+    bundles = [read_bundle(p) for p in bundle_paths]
+    doc, ctx = diagnose(bundles, cfg)
+    plots = residual_plots(plots_dir, doc["specimen"], ctx) + candidates_plot(plots_dir, doc["specimen"], doc)
+    doc["plots"] = plots
+    write_diagnosis(out_json, doc)
+    write_text(out_md, markdown(doc, plots))
+    log(f"wrote {out_json}: {doc['result'] if doc['result'] == 'none' else ', '.join(doc['result'])} "
+        f"in {doc['seconds']:.0f} s")
+    return doc

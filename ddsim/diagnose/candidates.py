@@ -1,0 +1,131 @@
+"""Candidate causes of a discrepancy: each names the extended model that adds its effect to the
+current model (ddsim.diagnose.model), neutral at the current fit, so that a score test on the
+current residuals screens it and a cross-validated fit measures its gain (docs/diagnose.md)."""
+from __future__ import annotations
+
+import numpy as np
+
+from ddsim.cloth.models import MEMBRANE
+
+CAUSES = ("hysteresis", "strain_stiffening", "anisotropy", "poisson_coupling", "bending_nonlinearity",
+          "bending_anisotropy", "rate_dependence", "heterogeneity", "force_sensor_offset", "time_offset")
+
+DESCRIPTIONS = {
+    "hysteresis": "Dahl-type internal friction in the membrane: friction stress s (N/m) whose sign follows "
+                  "the loading direction of the load program",
+    "strain_stiffening": "one more control point on the stretch curves at the largest strain reached",
+    "anisotropy": "separate warp and weft stretch curves",
+    "poisson_coupling": "warp-weft coupling term k G_uu G_vv (N/m) in the membrane energy",
+    "bending_nonlinearity": "one more control point on the bending curves at the largest curvature reached",
+    "bending_anisotropy": "separate warp and weft bending curves",
+    "rate_dependence": "Kelvin-Voigt viscous membrane stress eta d eps/dt (eta in N s/m)",
+    "heterogeneity": "membrane stiffness times 1 + a inside a disc (centre and radius from a scan)",
+    "force_sensor_offset": "a bias (N) per load cell, subtracted from its readings",
+    "time_offset": "the force stream shifted in time against the geometry (s)",
+}
+
+
+def has_type(data, *types):
+    return any(e.type in types for e in data.exps)
+
+
+def covers(spec):
+    """Causes the model already represents."""
+    out = []
+    if "stretch_weft" not in spec.ties:
+        out.append("anisotropy")
+    if "bend_weft" not in spec.ties:
+        out.append("bending_anisotropy")
+    if all(spec.curves[c].n >= 3 for c in ("stretch_warp", "stretch_weft")):
+        out.append("strain_stiffening")
+    if all(spec.curves[c].n >= 3 for c in ("bend_warp", "bend_weft")):
+        out.append("bending_nonlinearity")
+    for name, cause in (("friction", "hysteresis"), ("viscosity", "rate_dependence"), ("poisson", "poisson_coupling"),
+                        ("patch", "heterogeneity"), ("bias", "force_sensor_offset"), ("time_offset", "time_offset")):
+        if getattr(spec, name) is not None:
+            out.append(cause)
+    return out
+
+
+def _strain_level(data, spec, curve, ev):
+    """90th percentile over frames of the 90th-percentile element strain of `curve`."""
+    from ddsim.diagnose.model import scaled_model
+    levels = []
+    for e in data.exps:
+        sim = ev.sims.get(e.name)
+        if sim is None:
+            continue
+        m = scaled_model(e.scene.model, spec)
+        for x in sim.xs:
+            s = [np.abs(eps)[t.weight > 0] for t, eps, _, _ in m._groups(x) if t.curve == curve]
+            if s and len(np.concatenate(s)):
+                levels.append(np.percentile(np.concatenate(s), 90))
+    return float(np.max(levels)) if levels else 0.0
+
+
+def _add_knot(spec, curves, level):
+    out = spec.copy()
+    for c in curves:
+        cur = out.curves[c]
+        if level <= 1e-9 or np.min(np.abs(cur.knots - level)) < 0.15 * level:
+            return None
+        new = cur.with_knot(level)
+        out.values[c] = cur.stiffness(out.values[c], new.knots)
+        out.curves[c] = new
+    return out
+
+
+def extend(cause, spec, data, ev):
+    """The extended model for `cause` from the current `spec`, or None if it does not apply."""
+    exps_of = lambda *t: [e for e in data.exps if e.type in t]  # noqa: E731
+    any_cords = any(st.cords for st in data.streams.values())
+    if cause == "anisotropy":
+        if "stretch_weft" not in spec.ties or not exps_of("stretch", "corner_pull"):
+            return None
+        out = spec.copy()
+        out.values["stretch_weft"] = np.array(out.values[out.ties.pop("stretch_weft")], float)
+        return out
+    if cause == "bending_anisotropy":
+        if "bend_weft" not in spec.ties or not exps_of("bend"):
+            return None
+        out = spec.copy()
+        out.values["bend_weft"] = np.array(out.values[out.ties.pop("bend_weft")], float)
+        return out
+    if cause == "strain_stiffening":
+        curves = [c for c in ("stretch_warp", "stretch_weft") if c not in spec.ties and spec.curves[c].n < 3]
+        if not curves or not exps_of("stretch"):
+            return None
+        return _add_knot(spec, curves, _strain_level(data, spec, "stretch_warp", ev))
+    if cause == "bending_nonlinearity":
+        curves = [c for c in ("bend_warp", "bend_weft") if c not in spec.ties and spec.curves[c].n < 3]
+        if not curves or not exps_of("bend"):
+            return None
+        return _add_knot(spec, curves, _strain_level(data, spec, "bend_warp", ev))
+    if cause == "poisson_coupling":
+        if spec.poisson is not None or spec.base != "stvk" or not exps_of("stretch"):
+            return None
+        return spec.copy(poisson=0.0)
+    if cause == "hysteresis":
+        if spec.friction is not None or not any_cords:
+            return None
+        return spec.copy(friction=0.0)
+    if cause == "rate_dependence":
+        if spec.viscosity is not None or not any_cords:
+            return None
+        return spec.copy(viscosity=0.0)
+    if cause == "force_sensor_offset":
+        if spec.bias is not None or not any_cords:
+            return None
+        names = sorted({c[1] for st in data.streams.values() for c in st.cords})
+        return spec.copy(bias={n: 0.0 for n in names})
+    if cause == "time_offset":
+        if spec.time_offset is not None or not any_cords:
+            return None
+        return spec.copy(time_offset=0.0)
+    if cause == "heterogeneity":
+        return None                     # scanned separately (ddsim.diagnose.scan_patch)
+    raise ValueError(f"unknown cause {cause!r}")
+
+
+def membrane_curves():
+    return MEMBRANE

@@ -1,0 +1,504 @@
+"""Extended cloth models for the diagnosis: a baseline cloth model (ddsim.cloth.models) plus the
+effect terms that candidate causes add, and a least-squares problem over their parameters with
+exact first-order sensitivities (dx/dtheta = -H^-1 dg/dtheta, as in ddsim.fit).
+
+Each extension is zero at its neutral value, so the baseline is the extended model at theta = 0
+and a score test on the baseline's residuals needs only the Jacobian columns there.
+
+- ties: a curve tied to another (isotropic baseline: weft = warp) shares its parameters;
+  untying it is the `anisotropy` / `bending_anisotropy` extension.
+- knots: an inserted control point (`strain_stiffening`, `bending_nonlinearity`).
+- friction s (N/m): internal friction of the membrane, a Dahl-type element whose state h in
+  [-1, 1] follows the loading direction of the measured load program; energy s h sum A |eps|.
+- viscosity eta (N s/m): Kelvin-Voigt stress eta d eps/dt, backward Euler between frames:
+  energy eta / (2 dt) sum A (eps - eps_prev)^2 (the previous frame's simulated strain).
+- poisson k (N/m): the warp-weft coupling k G_uu G_vv the diagonalized St.VK leaves out.
+- patch a: membrane stiffness times 1 + a b(u) with b a smooth disc of given centre and radius.
+- bias b (N) per load cell: the cord pulls with (reading - b).
+- time_offset d (s): the force reading at time t is the force at t + d.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import scipy.sparse as sp
+
+from ddsim.cloth.curves import StiffnessCurve
+from ddsim.cloth.experiment import initial_positions
+from ddsim.cloth.models import BENDING, MEMBRANE, ClothModel
+from ddsim.cloth.statics import FrameBC
+from ddsim.solve import SolveError, factorize
+
+ABS_EPS = 2e-3             # smoothing of |eps| in the friction term (strain)
+DAHL_WIDTH = 0.15          # Dahl state relaxes over this fraction of the experiment's peak load
+POSITION_FLOOR = 1e-4      # m: residual scale when a bundle states no position noise
+PATCH_EDGE = 0.25          # smooth edge of the patch, as a fraction of its radius
+
+
+# --- specification --------------------------------------------------------------------------
+
+@dataclass
+class Spec:
+    """A model: curves and values, ties, and effect parameters (neutral = baseline)."""
+    base: str
+    curves: dict
+    values: dict
+    ties: dict = field(default_factory=dict)         # slave curve -> master curve
+    friction: float | None = None                    # None: the term is absent
+    viscosity: float | None = None
+    poisson: float | None = None
+    patch: dict | None = None                        # {"amp", "center" (2,), "radius"}
+    bias: dict | None = None                         # load-cell (cord name) -> N
+    time_offset: float | None = None
+
+    def copy(self, **kw):
+        out = replace(self, curves=dict(self.curves), values={k: np.array(v, float) for k, v in self.values.items()},
+                      ties=dict(self.ties), patch=None if self.patch is None else dict(self.patch),
+                      bias=None if self.bias is None else dict(self.bias))
+        for k, v in kw.items():
+            setattr(out, k, v)
+        return out
+
+    def resolved_values(self):
+        vals = {k: np.asarray(v, float) for k, v in self.values.items()}
+        for s, m in self.ties.items():
+            vals[s] = vals[m].copy()
+        return vals
+
+    def resolved_curves(self):
+        cur = dict(self.curves)
+        for s, m in self.ties.items():
+            cur[s] = cur[m]
+        return cur
+
+    @property
+    def free_curves(self):
+        return [c for c in self.curves if c not in self.ties]
+
+    # parameter vector: log curve values, then linear effect parameters
+    def layout(self):
+        out = [("curve", c, self.curves[c].n) for c in self.free_curves]
+        for name in ("friction", "viscosity", "poisson", "time_offset"):
+            if getattr(self, name) is not None:
+                out.append((name, None, 1))
+        if self.patch is not None:
+            out.append(("patch", None, 1))
+        if self.bias is not None:
+            for k in sorted(self.bias):
+                out.append(("bias", k, 1))
+        return out
+
+    def pack(self):
+        q = []
+        for kind, key, n in self.layout():
+            if kind == "curve":
+                q.append(np.log(np.asarray(self.values[key], float)))
+            elif kind == "patch":
+                q.append([self.patch["amp"]])
+            elif kind == "bias":
+                q.append([self.bias[key]])
+            else:
+                q.append([getattr(self, kind)])
+        return np.concatenate(q) if q else np.zeros(0)
+
+    def unpack(self, q):
+        out, i = self.copy(), 0
+        for kind, key, n in self.layout():
+            v = q[i:i + n]
+            if kind == "curve":
+                out.values[key] = np.exp(v)
+            elif kind == "patch":
+                out.patch["amp"] = float(v[0])
+            elif kind == "bias":
+                out.bias[key] = float(v[0])
+            else:
+                setattr(out, kind, float(v[0]))
+            i += n
+        return out
+
+    def names(self):
+        out = []
+        for kind, key, n in self.layout():
+            if kind == "curve":
+                out += [f"log {key}[{j}]" for j in range(n)]
+            elif kind == "bias":
+                out.append(f"bias {key} (N)")
+            else:
+                out.append(kind)
+        return out
+
+    def to_json(self):
+        d = {"base": self.base, "ties": dict(self.ties),
+             "curves": {c: {"knots": self.curves[c].knots.tolist(), "values": np.asarray(self.values[c]).tolist()}
+                        for c in self.free_curves}}
+        for name in ("friction", "viscosity", "poisson", "time_offset"):
+            if getattr(self, name) is not None:
+                d[name] = float(getattr(self, name))
+        if self.patch is not None:
+            d["patch"] = {"amp": float(self.patch["amp"]), "center_m": [float(c) for c in self.patch["center"]],
+                          "radius_m": float(self.patch["radius"])}
+        if self.bias is not None:
+            d["bias_N"] = {k: float(v) for k, v in self.bias.items()}
+        return d
+
+
+def baseline_spec(base, isotropic=True, bending_isotropic=True, values=None):
+    curves = {c: StiffnessCurve([0.0]) for c in MEMBRANE + BENDING}
+    vals = values or {"stretch_warp": [200.0], "stretch_weft": [200.0], "shear": [30.0],
+                      "bend_warp": [2e-6], "bend_weft": [2e-6]}
+    ties = {}
+    if isotropic:
+        ties["stretch_weft"] = "stretch_warp"
+    if bending_isotropic:
+        ties["bend_weft"] = "bend_warp"
+    return Spec(base, curves, {k: np.asarray(v, float) for k, v in vals.items()}, ties)
+
+
+# --- experiment extras ----------------------------------------------------------------------
+
+@dataclass
+class Streams:
+    """What the effect terms need of an experiment beyond ddsim.cloth.experiment: the cords by
+    name with their full-rate tension streams, the Dahl state per frame and the element centres."""
+    cords: list                  # (clip index, name, t (T,), tension (T,), direction (Tf, 3) at frames)
+    times: np.ndarray            # (Tf,) frame times
+    dahl: np.ndarray             # (Tf,) Dahl state h
+    tension_rate: list           # per cord: dT/dt at the frames
+
+
+def dahl_state(load, width):
+    """Dahl friction state along a load program: h -> sgn(d load) exponentially over `width`."""
+    h, out = 0.0, [0.0]
+    for a, b in zip(load[:-1], load[1:]):
+        d = b - a
+        if abs(d) > 0:
+            s = np.sign(d)
+            h = s - (s - h) * np.exp(-abs(d) / width)
+        out.append(h)
+    return np.asarray(out)
+
+
+def streams_for(exp, bundle):
+    names = [c.name for c in bundle.clips]
+    fids = exp.frame_ids
+    t = np.asarray(bundle.time_s, float)
+    cords, rates = [], []
+    for cord in bundle.cords:
+        k = names.index(cord.clip)
+        T = np.asarray(cord.tension_N, float)
+        cords.append((k, cord.name, t, T, np.asarray(cord.direction, float)[fids]))
+        rates.append(np.gradient(T, t)[fids] if len(t) > 1 else np.zeros(len(fids)))
+    load = np.zeros(len(t))
+    for _, _, _, T, _ in cords:
+        load = load + np.abs(T)
+    peak = float(np.max(load)) if load.size else 0.0
+    h = dahl_state(load, DAHL_WIDTH * peak)[fids] if peak > 0 else np.zeros(len(fids))
+    return Streams(cords, t[fids], h, rates)
+
+
+def frame_bc(exp, st: Streams, f, spec: Spec):
+    """The frame's boundary conditions with the load-cell bias and time offset applied."""
+    bc = exp.frames[f]
+    if not st.cords or (spec.bias is None and spec.time_offset is None):
+        return bc
+    forces = [np.zeros(3) if k not in exp.cords else None for k in range(len(bc.forces))]
+    for (k, name, t, T, d), _ in zip(st.cords, st.tension_rate):
+        tf = st.times[f]
+        if spec.time_offset is not None:
+            tension = float(np.interp(tf - spec.time_offset, t, T))
+        else:
+            tension = float(np.interp(tf, t, T))
+        if spec.bias is not None:
+            tension -= spec.bias.get(name, 0.0)
+        forces[k] = (forces[k] if forces[k] is not None else 0.0) + tension * d[f]
+    forces = [np.zeros(3) if F is None else F for F in forces]
+    return FrameBC(bc.poses, forces, bc.gravity)
+
+
+def interp_slope(tq, t, T):
+    """Slope of the piecewise-linear interpolant of (t, T) at tq (0 outside the samples)."""
+    if len(t) < 2 or tq <= t[0] or tq >= t[-1]:
+        return 0.0
+    i = int(np.searchsorted(t, tq, side="right") - 1)
+    return float((T[i + 1] - T[i]) / (t[i + 1] - t[i]))
+
+
+def force_jacobian(exp, st: Streams, f, spec: Spec):
+    """d(force on each driven clip)/d(effect parameter): {param key: [(clip index, (3,))]}."""
+    out = {}
+    if not st.cords:
+        return out
+    for (k, name, t, T, d), rate in zip(st.cords, st.tension_rate):
+        if spec.time_offset is not None:
+            r = interp_slope(st.times[f] - spec.time_offset, t, T)
+            out.setdefault(("time_offset", None), []).append((k, -r * d[f]))
+        if spec.bias is not None and name in spec.bias:
+            out.setdefault(("bias", name), []).append((k, -d[f]))
+    return out
+
+
+# --- the extended energy ----------------------------------------------------------------------
+
+def patch_field(uv, center, radius):
+    """Smooth disc indicator b(u) in [0, 1]: 1 inside radius - edge, 0 beyond radius + edge."""
+    r = np.linalg.norm(uv - np.asarray(center), axis=1)
+    w = PATCH_EDGE * radius
+    return 0.5 * (1.0 - np.tanh((r - radius) / (0.5 * w)))
+
+
+def _centres(model, elems):
+    return model.mesh.uv[elems].mean(1)
+
+
+def scaled_model(model: ClothModel, spec: Spec) -> ClothModel:
+    """The baseline model with the spec's values and, for a patch, membrane weights times 1 + a b."""
+    m = model.with_curves(spec.resolved_curves(), spec.resolved_values())
+    if spec.patch is None or spec.patch["amp"] == 0.0:
+        return m
+    terms = []
+    for t in m.terms:
+        if t.curve in MEMBRANE:
+            b = patch_field(_centres(m, t.elems), spec.patch["center"], spec.patch["radius"])
+            t = replace(t, weight=t.weight * (1.0 + spec.patch["amp"] * b))
+        terms.append(t)
+    return ClothModel(m.name, m.mesh, terms, m.curves, m.values, m.warp_angle, m._pattern)
+
+
+class Extended:
+    """Energy of a frame: the (scaled) cloth model plus friction, viscosity and Poisson terms."""
+
+    def __init__(self, model: ClothModel, spec: Spec, h=0.0, dt=None, prev=None):
+        self.m, self.spec, self.h, self.dt, self.prev = model, spec, h, dt, prev
+        self.membrane = [t for t in model.terms if t.curve in MEMBRANE]
+
+    def _strains(self, x):
+        cache = {}
+        for t in self.membrane:
+            k = id(t.measure)
+            if k not in cache:
+                cache[k] = t.measure(x)
+        return cache
+
+    def energy(self, x, values=None, hessian=True):
+        E, g, H = self.m.energy(x, hessian=hessian)
+        s = self.spec
+        fr = s.friction if s.friction is not None else 0.0
+        vi = s.viscosity if (s.viscosity is not None and self.dt and self.prev is not None) else 0.0
+        po = s.poisson if s.poisson is not None else 0.0
+        if fr * self.h == 0.0 and vi == 0.0 and po == 0.0:
+            return E, g, H
+        M = self._strains(x)
+        add_E, blocks = 0.0, []
+        for t in self.membrane:
+            eps, ge, he = M[id(t.measure)]
+            eps = eps - t.rest
+            w = t.weight
+            d1 = np.zeros_like(eps)
+            d2 = np.zeros_like(eps)
+            if fr * self.h != 0.0:
+                a = np.sqrt(eps ** 2 + ABS_EPS ** 2)
+                add_E += fr * self.h * float(w @ (a - ABS_EPS))
+                d1 += fr * self.h * w * eps / a
+                d2 += fr * self.h * w * ABS_EPS ** 2 / a ** 3
+            if vi != 0.0:
+                de = eps - self.prev[id(t)]
+                add_E += 0.5 * vi / self.dt * float(w @ de ** 2)
+                d1 += vi / self.dt * w * de
+                d2 += vi / self.dt * w
+            blocks.append((t.elems, d1[:, None] * ge,
+                           (d2[:, None, None] * np.einsum("ni,nj->nij", ge, ge) + d1[:, None, None] * he)
+                           if hessian else None))
+        if po != 0.0:
+            tu = next((t for t in self.membrane if t.curve == "stretch_warp"), None)
+            tv = next((t for t in self.membrane if t.curve == "stretch_weft"), None)
+            if tu is not None and tv is not None and tu.elems is tv.elems:
+                eu, gu, hu = M[id(tu.measure)]
+                ev, gv, hv = M[id(tv.measure)]
+                w = tu.weight
+                add_E += po * float(w @ (eu * ev))
+                gl = po * w[:, None] * (ev[:, None] * gu + eu[:, None] * gv)
+                Hl = (po * w[:, None, None] * (np.einsum("ni,nj->nij", gu, gv) + np.einsum("ni,nj->nij", gv, gu)
+                                              + ev[:, None, None] * hu + eu[:, None, None] * hv)) if hessian else None
+                blocks.append((tu.elems, gl, Hl))
+        g = g.copy()
+        rows, cols, data = [], [], []
+        for elems, gl, Hl in blocks:
+            r, c, dof = self.m._scatter(elems, None)
+            np.add.at(g, dof.ravel(), gl.ravel())
+            if hessian:
+                rows.append(r), cols.append(c), data.append(Hl.ravel())
+        if hessian and data:
+            H = H + sp.coo_matrix((np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))),
+                                  shape=H.shape).tocsr()
+        return E + add_E, g, H
+
+    def strain_snapshot(self, x):
+        M = self._strains(x)
+        return {id(t): M[id(t.measure)][0] - t.rest for t in self.membrane}
+
+    def strain_gradients(self, x):
+        M = self._strains(x)
+        return {id(t): M[id(t.measure)][1] for t in self.membrane}
+
+    def history_columns(self, x, prev_grads, dx_prev):
+        """(d g / d x_prev) dx_prev (3V, nq): the viscous term's dependence on the previous frame,
+        -eta/dt sum_e w_e ge_e (ge_prev_e . dx_prev_e)."""
+        s = self.spec
+        out = np.zeros((self.m.n_dof, dx_prev.shape[1]))
+        if not (s.viscosity and self.dt and self.prev is not None and prev_grads is not None):
+            return out
+        M = self._strains(x)
+        for t in self.membrane:
+            ge = M[id(t.measure)][1]
+            _, _, dof = self.m._scatter(t.elems, None)
+            a = np.einsum("nk,nkq->nq", prev_grads[id(t)], dx_prev[dof])       # (n, nq)
+            contrib = -(s.viscosity / self.dt) * t.weight[:, None, None] * ge[:, :, None] * a[:, None, :]
+            np.add.at(out, dof.ravel(), contrib.reshape(-1, dx_prev.shape[1]))
+        return out
+
+    def effect_columns(self, x):
+        """dg/d(effect parameter) (3V,) for friction, viscosity, poisson, patch amplitude."""
+        s, out = self.spec, {}
+        M = self._strains(x)
+        V3 = self.m.n_dof
+
+        def col(pairs):
+            g = np.zeros(V3)
+            for elems, gl in pairs:
+                _, _, dof = self.m._scatter(elems, None)
+                np.add.at(g, dof.ravel(), gl.ravel())
+            return g
+
+        if s.friction is not None:
+            pairs = []
+            for t in self.membrane:
+                eps, ge, _ = M[id(t.measure)]
+                eps = eps - t.rest
+                pairs.append((t.elems, (self.h * t.weight * eps / np.sqrt(eps ** 2 + ABS_EPS ** 2))[:, None] * ge))
+            out["friction"] = col(pairs)
+        if s.viscosity is not None:
+            pairs = []
+            if self.dt and self.prev is not None:
+                for t in self.membrane:
+                    eps, ge, _ = M[id(t.measure)]
+                    de = eps - t.rest - self.prev[id(t)]
+                    pairs.append((t.elems, (t.weight * de / self.dt)[:, None] * ge))
+            out["viscosity"] = col(pairs)
+        if s.poisson is not None:
+            tu = next((t for t in self.membrane if t.curve == "stretch_warp"), None)
+            tv = next((t for t in self.membrane if t.curve == "stretch_weft"), None)
+            pairs = []
+            if tu is not None and tv is not None and tu.elems is tv.elems:
+                eu, gu, _ = M[id(tu.measure)]
+                ev, gv, _ = M[id(tv.measure)]
+                pairs.append((tu.elems, tu.weight[:, None] * (ev[:, None] * gu + eu[:, None] * gv)))
+            out["poisson"] = col(pairs)
+        if s.patch is not None:
+            # d/da of sum w (1 + a b) Psi(eps): the membrane energy gradient with weights w b
+            terms = [replace(t, weight=t.weight * patch_field(_centres(self.m, t.elems), s.patch["center"],
+                                                                 s.patch["radius"]) / (1.0 + s.patch["amp"] *
+                     patch_field(_centres(self.m, t.elems), s.patch["center"], s.patch["radius"])))
+                     for t in self.m.terms if t.curve in MEMBRANE]
+            bm = ClothModel(self.m.name, self.m.mesh, terms, self.m.curves, self.m.values, self.m.warp_angle,
+                            self.m._pattern)
+            out["patch"] = bm.energy(x, hessian=False)[1]
+        return out
+
+
+# --- simulation with sensitivities ----------------------------------------------------------
+
+@dataclass
+class Sim:
+    """Simulated frames of one experiment: predicted observations and their Jacobians."""
+    xs: list
+    pred: np.ndarray             # (T, P, d)
+    J: np.ndarray | None         # (T, P, d, nq)
+
+
+def curve_columns(model, spec: Spec, x):
+    """dg/dq for the log control values of each free curve, tied curves summed into their master."""
+    cols = model.basis_gradients(x)
+    vals = spec.resolved_values()
+    out = {}
+    for c in spec.curves:
+        if c not in cols:
+            continue
+        master = spec.ties.get(c, c)
+        block = cols[c] * vals[c][None, :]
+        out[master] = out.get(master, 0.0) + block
+    return out
+
+
+def simulate(exp, st: Streams, spec: Spec, cache=None, jacobian=True, tol=1e-9):
+    """Simulate every frame in order (history terms need the previous one); first-order
+    sensitivities of the observations with respect to spec.pack() if `jacobian`."""
+    base = scaled_model(exp.scene.model, spec)
+    layout = spec.layout()
+    nq = sum(n for _, _, n in layout)
+    sc = exp.scene
+    xs, preds, Js = [], [], []
+    x_prev = bc_prev = None
+    prev_strain = prev_grads = dx_prev = None
+    for f in range(exp.n_frames):
+        bc = frame_bc(exp, st, f, spec)
+        dt = float(st.times[f] - st.times[f - 1]) if f > 0 else None
+        model = Extended(base, spec, h=float(st.dahl[f]), dt=dt if dt and dt > 0 else None, prev=prev_strain)
+        x0 = cache.get((exp.name, f)) if cache is not None else None
+        if x0 is None:
+            x0 = initial_positions(exp, f, x_prev, bc_prev)
+        x, _ = sc.solve(bc, x0, model, tol=tol, label=f"{exp.name} frame {f}")
+        if cache is not None:
+            cache[(exp.name, f)] = x
+        xs.append(x)
+        preds.append(exp.predict(x))
+        if jacobian and nq:
+            dp, dx_prev = _frame_jacobian(exp, st, f, spec, model, bc, x, layout, prev_grads, dx_prev)
+            Js.append(dp)
+            prev_grads = model.strain_gradients(x) if spec.viscosity else None
+        prev_strain = model.strain_snapshot(x)
+        x_prev, bc_prev = x, bc
+    J = np.asarray(Js) if (jacobian and nq) else None
+    return Sim(xs, np.asarray(preds), J)
+
+
+def _frame_jacobian(exp, st, f, spec, model, bc, x, layout, prev_grads=None, dx_prev=None):
+    sc = exp.scene
+    ccols = curve_columns(model.m, spec, x)
+    ecols = model.effect_columns(x)
+    fjac = force_jacobian(exp, st, f, spec)
+    R = np.zeros((sc.n_dof, sum(n for _, _, n in layout)))     # right-hand sides: dy = H^-1 R
+    i = 0
+    for kind, key, n in layout:
+        if kind == "curve":
+            if key in ccols:
+                R[:, i:i + n] = -(sc.Bt @ ccols[key])
+        elif kind in ("friction", "viscosity", "poisson", "patch"):
+            R[:, i] = -(sc.Bt @ ecols[kind])
+        else:
+            for k, dF in fjac.get((kind, key), []):
+                if k in sc.driven:
+                    R[:, i] += sc.force_columns(k) @ dF
+        i += n
+    if dx_prev is not None and prev_grads is not None:
+        R -= sc.Bt @ model.history_columns(x, prev_grads, dx_prev)
+    lu = factorize(sc.reduced_hessian(x, bc, model))
+    dy = lu.solve(R)
+    dx_flat = np.asarray(sc.B @ dy)
+    dx = dx_flat.reshape(len(x), 3, -1)
+    dp = np.einsum("pv,vdq->pdq", exp.S.toarray() if sp.issparse(exp.S) else exp.S, dx) \
+        if not sp.issparse(exp.S) else (exp.S @ dx.reshape(len(x), -1)).reshape(-1, 3, dx.shape[-1])
+    if exp.proj is not None:
+        dp = np.einsum("dk,pkq->pdq", exp.proj[1], dp)
+    return dp, dx_flat
+
+
+def sigma(exp):
+    return max(float(exp.noise.get("position_m", 0.0)), POSITION_FLOOR)
+
+
+def safe_simulate(*a, **kw):
+    try:
+        return simulate(*a, **kw)
+    except (SolveError, np.linalg.LinAlgError, RuntimeError) as err:
+        return err

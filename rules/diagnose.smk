@@ -1,0 +1,25 @@
+from ddsim.config import diagnose_config
+
+
+# What the baseline model gets wrong on a specimen, the named cause, the extended
+# model and its held-out gain (docs/diagnose.md).
+rule diagnose:
+    input:
+        bundles=lambda w: bundles(w.specimen, role="fit"),
+    output:
+        json="results/{specimen}/diagnosis.json",
+        md="results/{specimen}/diagnosis.md",
+    params:
+        config=lambda w: diagnose_config(config, w.specimen),
+        plots=lambda w, output: Path(output.json).parent / "plots",
+    log:
+        "logs/diagnose/{specimen}.log",
+    threads: 1
+    resources:
+        mem_mb=4000,
+        runtime=60,
+    conda:
+        "../envs/mechanics.yaml"
+    shell:
+        "ddsim diagnose --config {params.config:q} --out {output.json:q} --md {output.md:q} "
+        "--plots {params.plots:q} {input.bundles:q} > {log:q} 2>&1"

@@ -1,0 +1,219 @@
+"""The diagnosis' extended models: energies and sensitivities by finite differences, the Dahl state,
+the score statistic's null distribution, and the diagnosis json format."""
+import json
+
+import numpy as np
+import pytest
+
+from ddsim.cloth.mesh import grid_mesh
+from ddsim.cloth.models import build_model
+from ddsim.diagnose.fitting import Evaluation, outlier_frames, score_statistic
+from ddsim.diagnose.model import Extended, baseline_spec, dahl_state, patch_field, scaled_model
+from ddsim.io.bundle_io import FormatError
+from ddsim.io.diagnosis import read_diagnosis, write_diagnosis
+
+
+def _model():
+    mesh = grid_mesh(0.05, 0.05, 5, 5)
+    return build_model("stvk", mesh, 0.0)
+
+
+def _x(model, rng, amp=2e-3):
+    x = np.column_stack([model.mesh.uv, np.zeros(model.mesh.n_vertices)])
+    x[:, 0] *= 1.05
+    return x + amp * rng.standard_normal(x.shape)
+
+
+def _prev(ext, x):
+    return ext.strain_snapshot(x)
+
+
+@pytest.mark.parametrize("term", ["friction", "viscosity", "poisson", "patch"])
+def test_extended_energy_gradient_and_hessian_match_finite_differences(term):
+    rng = np.random.default_rng(1)
+    m = _model()
+    spec = baseline_spec("stvk")
+    kw = {"friction": {"friction": 3.0}, "viscosity": {"viscosity": 50.0}, "poisson": {"poisson": 40.0},
+          "patch": {"patch": {"amp": 1.5, "center": np.array([0.02, 0.03]), "radius": 0.015}}}[term]
+    spec = spec.copy(**kw)
+    x = _x(m, rng)
+    base = scaled_model(m, spec)
+    ext = Extended(base, spec, h=0.7, dt=0.5, prev=_prev(Extended(base, spec), x + 1e-3 * rng.standard_normal(x.shape)))
+    E, g, H = ext.energy(x)
+    d = rng.standard_normal(x.shape)
+    h = 1e-7
+    Ep, gp, _ = ext.energy(x + h * d)
+    Em, gm, _ = ext.energy(x - h * d)
+    assert abs((Ep - Em) / (2 * h) - g @ d.ravel()) <= 1e-6 * max(1.0, abs(g @ d.ravel()))
+    fd = (gp - gm) / (2 * h)
+    assert np.linalg.norm(fd - H @ d.ravel()) <= 1e-5 * max(1.0, np.linalg.norm(fd))
+
+
+@pytest.mark.parametrize("term", ["friction", "viscosity", "poisson", "patch"])
+def test_effect_columns_are_the_parameter_derivative_of_the_gradient(term):
+    rng = np.random.default_rng(2)
+    m = _model()
+    x = _x(m, rng)
+    prev_x = x + 1e-3 * rng.standard_normal(x.shape)
+
+    def grad(v):
+        kw = {"friction": {"friction": v}, "viscosity": {"viscosity": v}, "poisson": {"poisson": v},
+              "patch": {"patch": {"amp": v, "center": np.array([0.025, 0.02]), "radius": 0.02}}}[term]
+        spec = baseline_spec("stvk").copy(**kw)
+        base = scaled_model(m, spec)
+        ext = Extended(base, spec, h=-0.4, dt=0.25, prev=Extended(base, spec).strain_snapshot(prev_x))
+        return ext, ext.energy(x, hessian=False)[1]
+
+    v, h = 0.8, 1e-5
+    ext, _ = grad(v)
+    col = ext.effect_columns(x)[term]
+    fd = (grad(v + h)[1] - grad(v - h)[1]) / (2 * h)
+    assert np.linalg.norm(col - fd) <= 1e-6 * max(1.0, np.linalg.norm(fd))
+
+
+def test_neutral_extensions_leave_the_baseline_energy_unchanged():
+    rng = np.random.default_rng(3)
+    m = _model()
+    x = _x(m, rng)
+    spec = baseline_spec("stvk")
+    E0, g0, _ = Extended(scaled_model(m, spec), spec).energy(x)
+    ext = spec.copy(friction=0.0, viscosity=0.0, poisson=0.0,
+                    patch={"amp": 0.0, "center": np.array([0.02, 0.02]), "radius": 0.01})
+    E1, g1, _ = Extended(scaled_model(m, ext), ext, h=1.0, dt=1.0, prev=Extended(m, ext).strain_snapshot(x)).energy(x)
+    assert E1 == pytest.approx(E0, rel=1e-12) and np.allclose(g1, g0, rtol=1e-12, atol=1e-15)
+
+
+def test_dahl_state_follows_the_loading_direction_and_saturates():
+    load = np.concatenate([np.linspace(0, 1, 11), np.linspace(1, 0, 11)[1:]])
+    h = dahl_state(load, 0.15)
+    assert h[0] == 0 and h[10] > 0.95 and h[-1] < -0.95
+    assert np.all(np.diff(h[:11]) >= 0) and np.all(np.diff(h[10:]) <= 0)
+    assert np.all(np.abs(h) <= 1)
+    held = dahl_state(np.array([0, 1, 1, 1.0]), 0.15)
+    assert held[1] == held[2] == held[3]                  # no load change: the state stays
+
+
+def test_patch_field_is_one_inside_zero_outside():
+    uv = np.array([[0.05, 0.05], [0.05, 0.058], [0.05, 0.09]])
+    b = patch_field(uv, [0.05, 0.05], 0.01)
+    assert b[0] > 0.99 and 0.4 < b[1] < 1 and b[2] < 1e-6
+
+
+def test_score_statistic_is_chi2_under_the_null():
+    """The score test of columns unrelated to the residuals: mean ~ dof, rejection rate ~ alpha."""
+    rng = np.random.default_rng(4)
+    stats_, n = [], 400
+    for _ in range(300):
+        Jb = rng.standard_normal((n, 3))
+        Jx = rng.standard_normal((n, 2))
+        r = rng.standard_normal(n) * 0.7
+        r -= Jb @ np.linalg.lstsq(Jb, r, rcond=None)[0]        # residual at the baseline's optimum
+        ev = Evaluation(r, np.hstack([Jb, Jx]), {}, {}, [])
+        lm, k, _ = score_statistic(ev, [3, 4], 3)
+        assert k == 2
+        stats_.append(lm)
+    stats_ = np.asarray(stats_)
+    assert 1.6 < stats_.mean() < 2.4
+    assert np.mean(stats_ > 9.21) < 0.04                       # chi2(2) 99% quantile
+
+
+def test_score_statistic_detects_a_real_direction():
+    rng = np.random.default_rng(5)
+    n = 400
+    Jb, Jx = rng.standard_normal((n, 2)), rng.standard_normal((n, 1))
+    r = 0.3 * Jx[:, 0] + rng.standard_normal(n)
+    r -= Jb @ np.linalg.lstsq(Jb, r, rcond=None)[0]
+    lm, _, _ = score_statistic(Evaluation(r, np.hstack([Jb, Jx]), {}, {}, []), [2], 2)
+    assert lm > 20
+
+
+def test_outlier_frames_flags_a_glitch_frame_only():
+    rng = np.random.default_rng(6)
+    z = np.abs(rng.standard_normal((10, 30)))
+    z[4] *= 40
+    obs = np.ones_like(z, bool)
+    assert np.flatnonzero(outlier_frames(z, obs)).tolist() == [4]
+    assert not outlier_frames(np.abs(rng.standard_normal((10, 30))), obs).any()
+
+
+def _doc(**kw):
+    f = {"cause": "heterogeneity", "evidence": {"statistic": 50.0, "dof": 1, "p_value": 1e-9, "threshold_p": 1e-3,
+                                                "z": 5.0},
+         "extended_model": {"adds": "patch", "parameters": {}}, "heldout_error_before": {"mm": 1.0},
+         "heldout_error_after": {"mm": 0.5}, "gain": 0.5,
+         "location": {"center_m": [0.05, 0.04], "radius_m": 0.02}}
+    doc = {"specimen": "s", "baseline": {"model": "stvk", "covers": [], "parameters": {}}, "findings": [f],
+           "result": ["heterogeneity"], "final_model": {"extends": ["heterogeneity"], "parameters": {}},
+           "robust": {"loss": "huber", "n_downweighted": 0}, "heldout_error_mm": {"baseline": 1.0, "final": 0.5}}
+    doc.update(kw)
+    return doc
+
+
+def test_diagnosis_json_round_trip(tmp_path):
+    write_diagnosis(tmp_path / "d.json", _doc())
+    assert read_diagnosis(tmp_path / "d.json")["findings"][0]["location"]["center_m"] == [0.05, 0.04]
+
+
+@pytest.mark.parametrize("change, field", [
+    ({"result": "none"}, "result"),
+    ({"findings": [{"cause": "glitch"}]}, "findings"),
+])
+def test_bad_diagnosis_names_the_field(tmp_path, change, field):
+    with pytest.raises(FormatError) as err:
+        write_diagnosis(tmp_path / "d.json", _doc(**change))
+    assert field in str(err.value)
+    assert not (tmp_path / "d.json").exists()
+
+
+def test_heterogeneity_without_location_is_rejected(tmp_path):
+    doc = _doc()
+    del doc["findings"][0]["location"]
+    (tmp_path / "d.json").write_text(json.dumps({"format": "ddsim.diagnosis", "version": 1, **doc}))
+    with pytest.raises(FormatError, match="location"):
+        read_diagnosis(tmp_path / "d.json")
+
+
+@pytest.fixture(scope="module")
+def stretch_data(tmp_path_factory):
+    """A small virtual stretch test (world finer than the fit) and its diagnosis experiment."""
+    from ddsim import diagnose as D
+    from ddsim.io import read_bundle
+    from rig.virtual import capture
+    out = tmp_path_factory.mktemp("stretch") / "stretch_warp"
+    world = {"truth": {"synthetic": "stvk_isotropic"}, "divisions": 8, "seed": 4,
+             "noise": {"position_m": 3e-4, "force_rel": 0.01, "force_offset_N": 0.005},
+             "protocol": {"max_force_N": 1.0, "cycles": 1, "frames_per_ramp": 3}, "effects": []}
+    capture({"name": "s", "kind": "cloth", "world": world,
+             "experiment": {"name": "stretch_warp", "type": "stretch", "direction": "warp", "role": "fit"}},
+            out, progress=False)
+    data, _ = D.prepare([read_bundle(out)], D.settings({"divisions": 4}))
+    return data
+
+
+@pytest.mark.parametrize("extra", [{}, {"friction": 0.5}, {"viscosity": 20.0}, {"poisson": 30.0},
+                                   {"time_offset": 0.3}, {"bias": {"pull": 0.02}},
+                                   {"patch": {"amp": 0.5, "center": np.array([0.05, 0.05]), "radius": 0.02}}])
+def test_simulated_observations_jacobian_matches_finite_differences(stretch_data, extra):
+    """dx/dtheta = -H^-1 (dg/dtheta + dg/dx_prev dx_prev/dtheta) (and the force columns of the
+    load-cell terms) against central differences of the simulated observations."""
+    from ddsim.diagnose.model import simulate
+    e = stretch_data.exps[0]
+    st = stretch_data.streams[e.name]
+    spec = baseline_spec("stvk").copy(**extra)
+    spec.values["stretch_warp"] = np.array([150.0])
+    q = spec.pack()
+    cache = {}
+    sim = simulate(e, st, spec, cache, jacobian=True, tol=1e-11)
+    rel_tol = 2e-3
+    for i in range(len(q)):
+        if np.abs(sim.J[..., i]).max() < 1e-12:
+            continue
+        h = 1e-4 * max(1.0, abs(q[i])) if i >= 5 or extra.get("time_offset") else 1e-4
+        qp, qm = q.copy(), q.copy()
+        qp[i] += h
+        qm[i] -= h
+        fp = simulate(e, st, spec.unpack(qp), dict(cache), jacobian=False, tol=1e-11).pred
+        fm = simulate(e, st, spec.unpack(qm), dict(cache), jacobian=False, tol=1e-11).pred
+        fd = (fp - fm) / (2 * h)
+        err = np.nanmax(np.abs(fd - sim.J[..., i]))
+        assert err <= rel_tol * np.nanmax(np.abs(fd)) + 1e-7, (spec.names()[i], err, np.nanmax(np.abs(fd)))
