@@ -7,7 +7,7 @@ from pathlib import Path
 
 from snakemake.utils import min_version
 
-from ddsim.config import NAME, experiments, load_config, one_of
+from ddsim.config import NAME, diagnosed, experiments, load_config, one_of
 
 min_version("9.0")
 
@@ -44,9 +44,11 @@ wildcard_constraints:
 
 include: "rules/common.smk"
 include: "rules/rig.smk"
+include: "rules/tetrahedralize.smk"
 include: "rules/measured.smk"
 include: "rules/fit.smk"
 include: "rules/validate.smk"
+include: "rules/diagnose.smk"
 include: "rules/report.smk"
 
 
@@ -55,3 +57,4 @@ rule all:
     input:
         "results/report.html",
         expand("results/{specimen}/validation.json", specimen=config["specimens"]),
+        expand("results/{specimen}/diagnosis.json", specimen=diagnosed(config)),

@@ -25,6 +25,12 @@ fit:
     steps: 800
     burn: 300
 
+# Stage diagnose (docs/diagnose.md): runs on every specimen with a diagnose: block.
+diagnose:
+  baseline: {model: stvk, isotropic: true, bending_isotropic: true}
+  divisions: 8
+  frames_per_experiment: 12
+
 specimens:
   gray-interlock:
     kind: cloth
@@ -44,3 +50,17 @@ specimens:
       noise: {position_m: 3.0e-4, force_rel: 0.01, force_offset_N: 0.005}
       protocol: {max_force_N: 1.5, cycles: 3, frames_per_ramp: 4}
       effects: []
+  # A specimen with a hidden effect: isotropic linear St.VK plus a warp/weft difference the
+  # diagnosis must find blind (only rig/virtual reads world:).
+  hidden-anisotropy:
+    kind: cloth
+    experiments: [stretch_warp, stretch_weft, bend_warp, bend_weft, corner_pull_1]
+    models: [stvk]
+    diagnose: {}
+    world:
+      truth: {synthetic: stvk_isotropic}
+      divisions: 16
+      seed: 13
+      noise: {position_m: 3.0e-4, force_rel: 0.01, force_offset_N: 0.005}
+      protocol: {max_force_N: 1.5, cycles: 3, frames_per_ramp: 3, hold_frames: 2, rate_factors: [1, 3, 1]}
+      effects: [{cause: anisotropy, magnitude: 1.0}]

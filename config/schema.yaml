@@ -21,6 +21,18 @@ properties:
     propertyNames: {$ref: "#/$defs/name"}
     additionalProperties: {$ref: "#/$defs/experiment"}
     default: {}
+  wang_experiments:
+    description: "the experiment catalog of virtual cloth specimens with protocol: wang2011 (Wang et al. 2011, notes sec. 3.5), by name"
+    type: object
+    propertyNames: {$ref: "#/$defs/name"}
+    additionalProperties: {$ref: "#/$defs/wang_experiment"}
+    default: {}
+  tissue_experiments:
+    description: the poke catalog of virtual solid specimens, by name (one bundle per poke)
+    type: object
+    propertyNames: {$ref: "#/$defs/name"}
+    additionalProperties: {$ref: "#/$defs/tissue_experiment"}
+    default: {}
   fit:
     type: object
     additionalProperties: false
@@ -39,6 +51,10 @@ properties:
           walkers: {type: integer, minimum: 2, default: 32}
           steps: {type: integer, minimum: 1, default: 1200}
           burn: {type: integer, minimum: 0, default: 400}
+  diagnose:
+    description: settings of the diagnose stage (docs/diagnose.md); a specimen with a diagnose block is diagnosed
+    $ref: "#/$defs/diagnose"
+    default: {}
   specimens:
     type: object
     minProperties: 1
@@ -46,6 +62,31 @@ properties:
     additionalProperties: {$ref: "#/$defs/specimen"}
 
 $defs:
+  diagnose:
+    type: object
+    additionalProperties: false
+    properties:
+      baseline:
+        description: the model the diagnosis starts from (linear curves)
+        type: object
+        additionalProperties: false
+        properties:
+          model: {enum: [stvk, soft_constraints, spring], default: stvk}
+          isotropic: {description: one stretch curve for warp and weft, type: boolean, default: true}
+          bending_isotropic: {description: one bending curve for warp and weft, type: boolean, default: true}
+      divisions: {description: fitting grid divisions per side, type: integer, minimum: 3}
+      frames_per_experiment: {description: 0 = all frames, type: integer, minimum: 0}
+      folds: {description: cross-validation blocks of frames per experiment, type: integer, minimum: 2}
+      alpha: {description: screening level of the score test, type: number, exclusiveMinimum: 0, maximum: 1}
+      min_gain: {description: smallest held-out gain that names a cause (fraction), type: number, minimum: 0, maximum: 1}
+      z: {description: paired z of the held-out improvement needed, type: number, minimum: 0}
+      max_findings: {type: integer, minimum: 1}
+      max_candidates: {description: candidates fitted per round, type: integer, minimum: 1}
+      patch_radius_m: {type: array, items: {type: number, exclusiveMinimum: 0}, minItems: 1}
+      patch_grid: {type: integer, minimum: 2}
+      max_iter: {type: integer, minimum: 1}
+      bootstrap: {type: integer, minimum: 0}
+      seed: {type: integer}
   name:
     description: a specimen, experiment or model name (also a path component)
     type: string
@@ -68,6 +109,17 @@ $defs:
       role: {description: "fit: used to fit; validation: held out", enum: [fit, validation]}
       description: {type: string}
 
+  wang_experiment:
+    description: "one sample of the Wang et al. 2011 protocol (rig/virtual/wang_protocol.py): biaxial: 400 mm square, 7 bottom x 5 side weights (35 frames); drape: a 200 x 50 mm strip advanced over a table edge"
+    type: object
+    additionalProperties: false
+    required: [type, bias_deg, role]
+    properties:
+      type: {enum: [biaxial, drape]}
+      bias_deg: {description: "angle of the warp from the sample's u edge (0, 45, 90 in the paper)", type: number, minimum: -90, maximum: 180}
+      role: {description: "fit: used to fit; validation: held out", enum: [fit, validation]}
+      description: {type: string}
+
   specimen:
     type: object
     additionalProperties: false
@@ -78,7 +130,20 @@ $defs:
       - {required: [measured], description: "measured: (a folder of your own bundles)"}
     properties:
       kind: {enum: [cloth, solid]}
-      world: {$ref: "#/$defs/world"}
+      protocol:
+        description: "virtual cloth: miguel2012 (cloth_experiments, the default) or wang2011 (wang_experiments)"
+        enum: [miguel2012, wang2011]
+      world:
+        description: "the virtual rig's world: #/$defs/world for kind cloth, #/$defs/solid_world for kind solid"
+        type: object
+      tetrahedralize:
+        description: the fitting tet mesh of a solid specimen (stage tetrahedralize)
+        type: object
+        additionalProperties: false
+        properties:
+          elements: {description: target number of tetrahedra, type: integer, minimum: 50, default: 1805}
+          tolerance_rel: {description: accepted relative deviation from elements, type: number, exclusiveMinimum: 0, maximum: 0.5, default: 0.1}
+          epsilon_rel: {description: fTetWild envelope, relative to the bounding box diagonal, type: number, exclusiveMinimum: 0, maximum: 0.1, default: 1.0e-3}
       measured:
         description: folder with one bundle subfolder per experiment; relative to the config file
         type: string
@@ -92,6 +157,103 @@ $defs:
       models:
         description: overrides the top-level models for this specimen
         $ref: "#/$defs/models"
+      diagnose:
+        description: run the diagnose stage on this specimen; keys override the top-level diagnose block
+        $ref: "#/$defs/diagnose"
+    if: {properties: {kind: {const: solid}}, required: [kind]}
+    then:
+      properties:
+        world: {$ref: "#/$defs/solid_world"}
+        tetrahedralize: {default: {}}
+    else:
+      properties:
+        world: {$ref: "#/$defs/world"}
+        tetrahedralize: {not: {}, description: "only for kind: solid"}
+
+  tissue_experiment:
+    description: one poke of a disc probe (Bickel et al. 2009); frame 0 is the rest, then one frame per depth
+    type: object
+    additionalProperties: false
+    required: [probe_diameter_m, site_m, depths_m, role]
+    properties:
+      type: {const: probe, default: probe}
+      probe_diameter_m: {description: disc diameter (m), type: number, exclusiveMinimum: 0, maximum: 0.1}
+      site_m:
+        description: "[x, y] (m) of the poked point on the top surface, from the footprint's centre"
+        type: array
+        items: {type: number, minimum: -0.1, maximum: 0.1}
+        minItems: 2
+        maxItems: 2
+      depths_m:
+        description: disc travel past first contact at each frame (m), increasing
+        type: array
+        items: {type: number, exclusiveMinimum: 0, maximum: 0.03}
+        minItems: 1
+      tilt_rad: {description: deliberate tilt of the probe from the surface normal, type: number, minimum: 0, maximum: 0.6, default: 0.0}
+      role: {description: "fit: used to fit; validation: held out", enum: [fit, validation]}
+      description: {type: string}
+
+  solid_world:
+    description: the virtual tissue rig's world (rig/virtual/tissue) for one solid specimen
+    type: object
+    additionalProperties: false
+    properties:
+      shape: {description: "pillow: 120 x 120 x 60 mm on a plate; face: a 12-25 mm tissue layer glued on a skull", enum: [pillow, face], default: pillow}
+      truth:
+        description: "a preset name (foam_pillow, face_tissue) or {preset, overrides}; the shape's preset when absent"
+        oneOf:
+          - {type: string, enum: [foam_pillow, face_tissue]}
+          - type: object
+            additionalProperties: false
+            properties:
+              preset: {enum: [foam_pillow, face_tissue]}
+              youngs_modulus_Pa: {description: small-strain Young's modulus, type: number, exclusiveMinimum: 0}
+              poisson_ratio: {type: number, exclusiveMinimum: -1, exclusiveMaximum: 0.5}
+              density_kg_m3: {type: number, exclusiveMinimum: 0}
+              stiffening:
+                description: "psi += mu alpha / (2 beta) (exp(beta s) - 1 - beta s), s = I1 - 3 - 2 ln J"
+                type: object
+                additionalProperties: false
+                properties:
+                  alpha: {type: number, minimum: 0}
+                  beta: {type: number, exclusiveMinimum: 0}
+              inclusion:
+                description: a stiff ellipsoid (world frame, m)
+                type: object
+                additionalProperties: false
+                properties:
+                  center_m: {type: array, items: {type: number}, minItems: 3, maxItems: 3}
+                  radii_m: {type: array, items: {type: number, exclusiveMinimum: 0}, minItems: 3, maxItems: 3}
+                  stiffness_ratio: {type: number, exclusiveMinimum: 0}
+                  width_rel: {type: number, exclusiveMinimum: 0}
+      elements: {description: tetrahedra of the world's own mesh (finer than any fitting mesh), type: integer, minimum: 48, default: 12000}
+      seed: {type: integer, default: 0}
+      plate: {description: "pillow on its plate: contact (one-sided, base does not slip), sliding (bilateral, frictionless) or fixed (glued)", enum: [contact, sliding, fixed], default: contact}
+      markers: {description: surface markers, type: integer, minimum: 1, maximum: 500, default: 40}
+      noise:
+        type: object
+        additionalProperties: false
+        default: {}
+        properties:
+          position_m: {description: marker (surface and shaft) position noise, type: number, minimum: 0, default: 3.0e-4}
+          force_rel: {description: relative gain noise of the force sensor, type: number, minimum: 0, default: 0.02}
+          force_offset_N: {description: std of the sensor's constant bias, type: number, minimum: 0, default: 0.01}
+          reading_counts: {description: std of the raw reading (counts), type: number, minimum: 0, default: 2.0}
+          miss_rate: {description: chance that a visible marker is missed in a frame, type: number, minimum: 0, maximum: 0.5, default: 0.03}
+          tilt_rad: {description: std of the hand's tilt of the probe, type: number, minimum: 0, default: 0.02}
+      probe:
+        type: object
+        additionalProperties: false
+        default: {}
+        properties:
+          rim_m: {description: fillet radius of the disc's edge, type: number, exclusiveMinimum: 0, default: 1.0e-3}
+          max_step_m: {description: largest depth increment of one solve, type: number, exclusiveMinimum: 0, default: 1.0e-3}
+          hover_m: {description: distance of the disc from the surface in the rest frame, type: number, exclusiveMinimum: 0, default: 5.0e-3}
+      effects:
+        description: hidden effects (none implemented for solids yet)
+        type: array
+        maxItems: 0
+        default: []
 
   world:
     description: the virtual rig's world for one specimen (ground truth, sensors, protocol)
@@ -104,13 +266,37 @@ $defs:
           - description: "a string: a shipped material name or a path to a table .json (relative to the config file)"
             type: string
             minLength: 1
-          - description: "an object {synthetic: NAME} with optional numeric parameter overrides"
+          - description: "an object {synthetic: NAME} with optional numeric parameter overrides, or a table read in a chosen form {table: NAME-or-path, form: secant (ARCSim's, as the string form) | energy (the conservative `wang` model of ddsim.cloth.wang), angle_scale: scale of the rows' angle variation, check_strain: Green strain up to which the energy must be convex}"
             type: object
-            required: [synthetic]
-            properties:
-              synthetic: {type: string, minLength: 1}
-            additionalProperties: {type: number}
+            if: {required: [table]}
+            then:
+              additionalProperties: false
+              properties:
+                table: {type: string, minLength: 1}
+                form: {enum: [secant, energy]}
+                angle_scale: {type: number, minimum: 0}
+                check_strain: {type: number, minimum: 0}
+            else:
+              required: [synthetic]
+              properties:
+                synthetic: {type: string, minLength: 1}
+              additionalProperties: {type: number}
       divisions: {description: world mesh divisions per side, type: integer, minimum: 4, default: 24}
+      wang2011:
+        description: "protocol wang2011 only (rig/virtual/wang_protocol.py DEFAULTS; world.divisions does not apply)"
+        type: object
+        additionalProperties: false
+        properties:
+          divisions: {description: world mesh divisions per side of the 400 mm sample (default 64), type: integer, minimum: 4}
+          drape_divisions: {description: world mesh divisions along the 200 mm drape strip (default 40), type: integer, minimum: 4}
+          bottom_g: {description: "bottom weights, g (default 0, 100, ..., 600)", type: array, items: {type: number, minimum: 0}, minItems: 1}
+          side_g: {description: "weights on each side, g (default 0, 100, ..., 400)", type: array, items: {type: number, minimum: 0}, minItems: 1}
+          bottom_clips: {description: small clips along the bottom edge (default 5), type: integer, minimum: 1}
+          side_clips: {description: small clips along each side edge (default 4), type: integer, minimum: 1}
+          overhangs_mm: {description: "drape overhangs, mm (default 10, 20, 35, 50, 70, 100)", type: array, items: {type: number, minimum: 0}, minItems: 1}
+          marker_spacing_m: {description: marker grid spacing (default 0.025), type: number, exclusiveMinimum: 0, maximum: 0.1}
+          miss_rate: {description: fraction of markers missed per frame (default 0.02), type: number, minimum: 0, exclusiveMaximum: 1}
+          substeps: {description: load steps the world takes per test (default 1), type: integer, minimum: 1}
       seed: {type: integer, default: 0}
       noise:
         type: object
@@ -128,6 +314,15 @@ $defs:
           max_force_N: {type: number, exclusiveMinimum: 0, default: 1.5}
           cycles: {type: integer, minimum: 1, default: 3}
           frames_per_ramp: {type: integer, minimum: 2, default: 6}
+          # options (absent: the protocol above); docs/diagnose.md "Hidden effects of the virtual rig"
+          hold_frames: {description: "stretch: frames held at the first peak (creep), 2 s apart", type: integer, minimum: 0}
+          rate_factors:
+            description: "stretch: load rate factor of each cycle (frames 2 s / factor apart), one per cycle"
+            type: array
+            items: {type: number, exclusiveMinimum: 0}
+            minItems: 1
+          loading: {description: "ramp, or step: each level reached in 0.2 s and held (a glitch, not a cause)", enum: [ramp, step]}
+          step_frames: {description: "loading step: frames per held level", type: integer, minimum: 1}
       effects:
         description: hidden effects the world has and the models may lack
         type: array
@@ -141,4 +336,32 @@ $defs:
               enum: [hysteresis, strain_stiffening, anisotropy, poisson_coupling,
                      bending_nonlinearity, bending_anisotropy, rate_dependence,
                      heterogeneity, force_sensor_offset, time_offset]
-            magnitude: {type: number}
+            magnitude: {description: "the cause's strength (units per cause, docs/diagnose.md); default inside its range", type: number}
+            # extra keys; each applies to one cause (rig.virtual rejects it for another)
+            stiffness_ratio: {description: "hysteresis: friction spring k_h / k0", type: number, exclusiveMinimum: 0}
+            substeps: {description: "hysteresis: increments per load step", type: integer, minimum: 1}
+            strain_ref: {description: "strain_stiffening: reference strain", type: number, exclusiveMinimum: 0}
+            shear: {description: "anisotropy: shear stiffness x (1 + shear); default the magnitude", type: number, exclusiveMinimum: -1}
+            curvature_ref: {description: "bending_nonlinearity: reference curvature (1/m)", type: number, exclusiveMinimum: 0}
+            substep_s: {description: "rate_dependence: longest time substep (s)", type: number, exclusiveMinimum: 0}
+            center_m: {description: "heterogeneity: patch centre [u, v] (m); seeded from world.seed if absent", type: array, items: {type: number, minimum: 0, maximum: 0.1}, minItems: 2, maxItems: 2}
+            radius_m: {description: "heterogeneity: patch radius (m); seeded if absent", type: number, exclusiveMinimum: 0}
+            edge_m: {description: "heterogeneity: width of the smooth rim (m)", type: number, minimum: 0}
+            bending: {description: "heterogeneity: the patch is stiffer in bending too", type: boolean}
+            cord: {description: "force_sensor_offset: only this cord's load cell (default all)", type: string}
+      glitches:
+        description: measurement glitches that are not causes (seeded per experiment where keys are absent)
+        type: array
+        items:
+          type: object
+          additionalProperties: false
+          required: [type]
+          properties:
+            type: {enum: [force_dropout, marker_loss]}
+            experiment: {description: only in this experiment (default every one), type: string}
+            cord: {description: "force_dropout: the cord misread as zero", type: string}
+            frame: {description: "force_dropout: the frame", type: integer, minimum: 0}
+            first_frame: {description: "marker_loss: first lost frame", type: integer, minimum: 0}
+            n_frames: {description: "marker_loss: number of lost frames", type: integer, minimum: 1}
+            center_m: {description: "marker_loss: centre [u, v] (m) of the lost disc of vertices", type: array, items: {type: number, minimum: 0, maximum: 0.1}, minItems: 2, maxItems: 2}
+            radius_m: {description: "marker_loss: radius of the lost disc (m)", type: number, exclusiveMinimum: 0}

@@ -27,15 +27,48 @@ def cmd_import(a):
     write_bundle(a.out, read_bundle(a.src))   # validated on read, atomic on write
 
 
+def _specimen_kind(bundles):
+    """specimen.kind of the bundles (cloth or solid), read from their bundle.json."""
+    from ddsim.io.bundle_io import load_json
+    kinds = {load_json(os.path.join(b, "bundle.json"))["specimen"].get("kind", "cloth") for b in bundles}
+    if len(kinds) != 1:
+        raise ValueError(f"bundles of both kinds {sorted(kinds)}: {', '.join(bundles)} (specimen.kind)")
+    return kinds.pop()
+
+
 def cmd_fit(a):
-    from ddsim.fit import run
     cfg = _json_arg(a.fit_config, "--fit-config") if a.fit_config else {}
+    if _specimen_kind(a.bundles) == "solid":
+        from ddsim.tissue.stage import run_fit
+        run_fit(a.bundles, a.model, cfg, a.out, a.posterior, a.plots, a.tets)
+        return
+    if a.model == "wang":
+        from ddsim.wang_fit import run
+    else:
+        from ddsim.fit import run
     run(a.bundles, a.model, cfg, a.out, a.posterior, a.plots)
 
 
 def cmd_validate(a):
+    if _specimen_kind(a.bundles) == "solid":
+        from ddsim.tissue.stage import run_validate
+        cfg = _json_arg(a.fit_config, "--fit-config") if a.fit_config else {}
+        run_validate(a.fits, a.bundles, a.out, a.plots, a.tets, cfg)
+        return
     from ddsim.validate import run
     run(a.fits, a.bundles, a.out, a.plots)
+
+
+def cmd_diagnose(a):
+    from ddsim.diagnose import run
+    cfg = _json_arg(a.config, "--config") if a.config else {}
+    run(a.bundles, cfg, a.out, a.md, a.plots)
+
+
+def cmd_tetrahedralize(a):
+    from ddsim.tetrahedralize import run
+    cfg = _json_arg(a.tet_config, "--tet-config") if a.tet_config else {}
+    run(a.bundles, cfg, a.out, a.quality, a.plot)
 
 
 def cmd_report(a):
@@ -58,21 +91,43 @@ def parser():
     s.add_argument("--out", required=True)
     s.set_defaults(func=cmd_import)
 
-    s = sub.add_parser("fit", help="fit a cloth model to the fitting bundles, with posterior and plots")
-    s.add_argument("--model", required=True, choices=["spring", "soft_constraints", "stvk"])
+    s = sub.add_parser("fit", help="fit a cloth or solid model to the fitting bundles, with posterior and plots")
+    s.add_argument("--model", required=True, choices=["spring", "soft_constraints", "stvk", "wang",
+                                                      "data_driven", "linear", "neo_hookean"])
     s.add_argument("--fit-config", help="the config's fit: block as JSON (divisions, max_knots, posterior, seed ...)")
     s.add_argument("--out", required=True, help="fit json")
     s.add_argument("--posterior", required=True, help="posterior npz")
+    s.add_argument("--tets", help="solid specimens: the tet mesh (results/{specimen}/tet.vtu)")
     s.add_argument("--plots", required=True, help="folder for the plots")
     s.add_argument("bundles", nargs="+", help="bundle folders")
     s.set_defaults(func=cmd_fit)
 
     s = sub.add_parser("validate", help="errors of every fitted model on every experiment; table and plots")
     s.add_argument("--fits", nargs="+", required=True)
+    s.add_argument("--tets", help="solid specimens: the tet mesh (results/{specimen}/tet.vtu)")
+    s.add_argument("--fit-config", help="solid specimens: the config's fit: block as JSON (simulation settings)")
     s.add_argument("--out", required=True, help="validation json")
     s.add_argument("--plots", required=True)
     s.add_argument("bundles", nargs="+")
     s.set_defaults(func=cmd_validate)
+
+    s = sub.add_parser("diagnose", help="what the baseline model gets wrong, the cause, the extended model "
+                                        "and its held-out gain (diagnosis json + markdown + plots)")
+    s.add_argument("--config", help="the config's diagnose: block as JSON (baseline, divisions, folds, alpha ...)")
+    s.add_argument("--out", required=True, help="diagnosis json")
+    s.add_argument("--md", required=True, help="diagnosis markdown")
+    s.add_argument("--plots", required=True, help="folder for the plots")
+    s.add_argument("bundles", nargs="+", help="bundle folders (the fitting experiments are used)")
+    s.set_defaults(func=cmd_diagnose)
+
+    s = sub.add_parser("tetrahedralize", help="tet mesh (fTetWild) of a solid specimen's rest surface, "
+                       "with a quality report and a plot")
+    s.add_argument("--tet-config", help="the specimen's tetrahedralize: block as JSON (elements, tolerance_rel, epsilon_rel)")
+    s.add_argument("--out", required=True, help="tet mesh to write (.vtu)")
+    s.add_argument("--quality", required=True, help="quality report json (dihedral angles, radius ratios, count)")
+    s.add_argument("--plot", required=True, help="PNG of the mesh and its quality")
+    s.add_argument("bundles", nargs="+", help="the specimen's bundle folders (they share one rest surface)")
+    s.set_defaults(func=cmd_tetrahedralize)
 
     s = sub.add_parser("report", help="one HTML report over the specimens' results")
     s.add_argument("--out", required=True)

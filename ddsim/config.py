@@ -101,8 +101,8 @@ def experiments(cfg: dict, specimen: str) -> dict[str, dict]:
         found = _measured_experiments(Path(spec["measured"]), key)
         where = spec["measured"]
     else:
-        found = cfg["cloth_experiments"]
-        where = "cloth_experiments"
+        where = catalog(cfg, specimen)
+        found = cfg[where]
     chosen = spec.get("experiments", list(found))
     unknown = [e for e in chosen if e not in found]
     if unknown:
@@ -134,6 +134,20 @@ def _measured_experiments(folder: Path, key: str) -> dict[str, dict]:
     return found
 
 
+def catalog(cfg: dict, specimen: str) -> str:
+    """The experiment catalog of a virtual specimen: tissue_experiments for solids, wang_experiments
+    for cloth with `protocol: wang2011` (Wang et al. 2011), else cloth_experiments."""
+    spec = cfg["specimens"][specimen]
+    if spec["kind"] == "solid":
+        return "tissue_experiments"
+    return "wang_experiments" if spec.get("protocol") == "wang2011" else "cloth_experiments"
+
+
+def tet_config(cfg: dict, specimen: str) -> str:
+    """The JSON given to `ddsim tetrahedralize --tet-config`: the specimen's tetrahedralize: block."""
+    return json.dumps(cfg["specimens"][specimen].get("tetrahedralize", {}), sort_keys=True)
+
+
 def models(cfg: dict, specimen: str) -> list[str]:
     """The models fitted to `specimen`: its own `models:` or the top-level list."""
     return cfg["specimens"][specimen].get("models", cfg["models"])
@@ -145,9 +159,10 @@ def rig_spec(cfg: dict, specimen: str, experiment: str) -> str:
     Sorted keys so that the string, which Snakemake tracks as a parameter, is stable.
     """
     spec = cfg["specimens"][specimen]
-    exp = cfg["cloth_experiments"].get(experiment)
+    where = catalog(cfg, specimen)
+    exp = cfg[where].get(experiment)
     if exp is None:
-        raise ConfigError(f"config: cloth_experiments: no experiment {experiment!r}")
+        raise ConfigError(f"config: {where}: no experiment {experiment!r}")
     return json.dumps({"name": specimen, "kind": spec["kind"], "world": spec["world"],
                        "experiment": {"name": experiment, **exp}}, sort_keys=True)
 
@@ -155,6 +170,22 @@ def rig_spec(cfg: dict, specimen: str, experiment: str) -> str:
 def fit_config(cfg: dict) -> str:
     """The JSON given to `ddsim fit --fit-config`: the `fit:` block plus the top-level `seed`."""
     return json.dumps({**cfg["fit"], "seed": cfg["seed"]}, sort_keys=True)
+
+
+def diagnosed(cfg: dict) -> list[str]:
+    """Specimens with a `diagnose:` block: the diagnose stage runs on them."""
+    return [s for s, spec in cfg["specimens"].items() if "diagnose" in spec]
+
+
+def diagnose_config(cfg: dict, specimen: str) -> str:
+    """The JSON given to `ddsim diagnose --config`: the top-level diagnose block, the specimen's
+    overrides (baseline merged key by key) and the top-level seed."""
+    top, own = dict(cfg.get("diagnose") or {}), dict(cfg["specimens"][specimen].get("diagnose") or {})
+    base = {**top.get("baseline", {}), **own.get("baseline", {})}
+    out = {"seed": cfg["seed"], **top, **own}
+    if base:
+        out["baseline"] = base
+    return json.dumps(out, sort_keys=True)
 
 
 def one_of(names) -> str:

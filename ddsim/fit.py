@@ -359,6 +359,9 @@ def fit_model(bundles, model_name, divisions=12, max_knots=3, max_iter=40, frame
 
 def model_from_fit(fit, mesh, warp_angle=0.0):
     """Rebuild a fitted model on a mesh from a fit json's parameters."""
+    if fit["model"] == "wang":          # tables, not curves (ddsim.wang_fit)
+        from ddsim.wang_fit import model_from_fit as wang_model
+        return wang_model(fit, mesh, warp_angle)
     p = fit["parameters"]
     curves = {c: StiffnessCurve(p[c]["knots"]) for c in CURVES}
     values = {c: np.asarray(p[c]["values"], float) for c in CURVES}
@@ -541,9 +544,10 @@ def _band_plots(plots_dir, model_name, exps, frames, chain_q, q_fit):
         sim = np.array([f["disp"] @ axis for f in fr]) * 1e3
         d_s = np.array([pick @ (f["ddisp"].T @ axis) for f in fr]).T * 1e3 + sim   # (S, T)
         meas = []
-        for f in fr:
-            T = e.frames[f["frame"]].poses[k]
-            meas.append((np.asarray(T)[:3, 3]) @ axis * 1e3)
+        c = e.scene.rest_xyz[e.scene.clips[k].vertices].mean(0)
+        for f in fr:                   # the measured displacement of the clip's centroid (it may turn)
+            T = np.asarray(e.frames[f["frame"]].poses[k])
+            meas.append((T[:3, :3] @ c + T[:3, 3] - c) @ axis * 1e3)
         plots.force_displacement(os.path.join(plots_dir, f"{model_name}_{e.name}_force.png"),
                                  f"{e.name}: {model_name} fit", [
             {"label": "measured", "disp_mm": np.array(meas), "force_N": F, "style": "k.-"},

@@ -12,6 +12,38 @@ def _fmt(v, nd=2):
     return "—" if v is None else (f"{v:.{nd}f}" if isinstance(v, float) else html.escape(str(v)))
 
 
+def diagnosis_section(path):
+    """What the baseline gets wrong, the named causes, the extended model and the held-out gain."""
+    from ddsim.io.diagnosis import read_diagnosis
+    doc = read_diagnosis(path)
+    b = doc["baseline"]
+    out = [f"<h3>Diagnosis (baseline {html.escape(b['model'])}, covers: "
+           f"{html.escape(', '.join(b['covers']) or 'nothing')})</h3>",
+           f"<p>Held-out position error (cross-validated): baseline {doc['heldout_error_mm']['baseline']:.3f} mm, "
+           f"final model {doc['heldout_error_mm']['final']:.3f} mm. "
+           f"Robust fit: {doc['robust']['n_downweighted']} samples down-weighted, "
+           f"{len(doc['robust'].get('force_repairs', []))} frames excluded as glitches.</p>"]
+    if not doc["findings"]:
+        out.append("<p><b>Result: none</b> (no candidate cause gives a significant held-out gain).</p>")
+        return out
+    out.append("<table><tr><th>#</th><th>cause</th><th>score statistic (dof), p</th><th>held-out before (mm)</th>"
+               "<th>after (mm)</th><th>gain (90% CI)</th><th>where / offset</th><th>extended model</th></tr>")
+    for i, f in enumerate(doc["findings"], 1):
+        ev, ci = f["evidence"], f.get("gain_ci90", [f["gain"]] * 2)
+        where = ""
+        if "location" in f:
+            c = f["location"]["center_m"]
+            where = f"({c[0] * 1e3:.1f}, {c[1] * 1e3:.1f}) mm, r {f['location']['radius_m'] * 1e3:.0f} mm"
+        elif "offset" in f:
+            where = html.escape(", ".join(f"{k} {v}" for k, v in f["offset"].items()))
+        out.append(f"<tr><td>{i}</td><td><b>{html.escape(f['cause'])}</b></td><td>{ev['statistic']:.1f} ({ev['dof']}), "
+                   f"{ev['p_value']:.2g}</td><td>{f['heldout_error_before']['mm']:.3f}</td>"
+                   f"<td>{f['heldout_error_after']['mm']:.3f}</td><td>{f['gain']:.0%} ({ci[0]:.0%}..{ci[1]:.0%})</td>"
+                   f"<td>{where}</td><td>{html.escape(f['extended_model']['adds'])}</td></tr>")
+    out.append("</table>")
+    return out
+
+
 def run(specimen_dirs, out):
     from ddsim.io import read_fit, read_validation
     outdir = Path(out).resolve().parent
@@ -51,6 +83,8 @@ def run(specimen_dirs, out):
                                for k, r in fit.get("reference", {}).items())
             parts.append(f"<tr><td>{m}</td><td>{fit['fit_seconds']:.1f}</td><td>{refs}</td></tr>")
         parts.append("</table>")
+        if (d / "diagnosis.json").exists():
+            parts += diagnosis_section(d / "diagnosis.json")
         pics = sorted((d / "plots").glob("*.png")) if (d / "plots").exists() else []
         parts.append("<h3>Plots</h3>" + "".join(
             f"<a href='{os.path.relpath(p, outdir)}'><img src='{os.path.relpath(p, outdir)}' width='380' "

@@ -93,6 +93,8 @@ def _stretch_plot(plots_dir, specimen, name, got):
 
 def _shear_plot(plots_dir, specimen, name, got):
     exp = next(iter(got.values()))[0]
+    if exp.scene.frame is not None:
+        return _frame_plot(plots_dir, specimen, name, got)
     k = exp.scene.driven[0]
     rest = exp.scene.rest_xyz
     H = rest[:, 2].max() - rest[:, 2].min()
@@ -106,6 +108,20 @@ def _shear_plot(plots_dir, specimen, name, got):
         series.append({"label": m, "angle_deg": np.degrees(np.arctan2(d, H)), "torque_Nm": torque,
                        "color": COLORS.get(m)})
     plots.shear_plot(os.path.join(plots_dir, f"{name}.png"), f"{specimen} {name}", series)
+
+
+def _frame_plot(plots_dir, specimen, name, got):
+    """Picture frame: the cords' torque on the frame (their generalized force on the shear angle,
+    N m) against the shear angle, measured from the bar poses and simulated."""
+    exp = next(iter(got.values()))[0]
+    fr = exp.scene.frame
+    meas = np.array([fr.angle_from_poses([bc.poses[k] for k in fr.bars]) for bc in exp.frames])
+    torque = np.array([np.asarray(bc.forces[fr.loaded]) @ fr.pin_motion(t)[1][2] for bc, t in zip(exp.frames, meas)])
+    series = [{"label": "measured", "angle_deg": np.degrees(meas), "torque_Nm": torque, "style": "k.-"}]
+    for m, (e, xs) in got.items():
+        th = np.array([fr.angle(x, e.scene.clips, e.scene.rest_xyz) for x in xs])
+        series.append({"label": m, "angle_deg": np.degrees(th), "torque_Nm": torque, "color": COLORS.get(m)})
+    plots.shear_plot(os.path.join(plots_dir, f"{name}.png"), f"{specimen} {name} (picture frame)", series)
 
 
 def _bend_plot(plots_dir, specimen, name, got, b):

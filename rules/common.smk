@@ -11,6 +11,30 @@ def bundles(specimen, role=None):
     ]
 
 
+SOLID_MODELS = ["data_driven", "linear", "neo_hookean"]
+
+
+def is_solid(specimen):
+    return config["specimens"][specimen].get("kind") == "solid"
+
+
+def specimen_models(specimen):
+    """The specimen's models; a solid without its own `models:` gets the solid ones."""
+    if is_solid(specimen) and "models" not in config["specimens"][specimen]:
+        return SOLID_MODELS
+    return models(config, specimen)
+
+
 def fits(specimen):
     """The fits of every model of the specimen."""
-    return [f"results/{specimen}/fit/{m}.json" for m in models(config, specimen)]
+    return [f"results/{specimen}/fit/{m}.json" for m in specimen_models(specimen)]
+
+
+def tet_mesh(specimen):
+    """The tet mesh a solid specimen's fit and validation use (nothing for cloth)."""
+    return [f"results/{specimen}/tet.vtu"] if is_solid(specimen) else []
+
+
+def tets_arg(specimen):
+    """The `--tets` option of `ddsim fit` / `ddsim validate` for a solid specimen."""
+    return f"--tets results/{specimen}/tet.vtu" if is_solid(specimen) else ""

@@ -2,6 +2,7 @@
 rule report:
     input:
         validations=expand("results/{specimen}/validation.json", specimen=config["specimens"]),
+        diagnoses=expand("results/{specimen}/diagnosis.json", specimen=diagnosed(config)),
     output:
         "results/report.html",
     params:

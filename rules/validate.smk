@@ -3,11 +3,14 @@ rule validate:
     input:
         fits=lambda w: fits(w.specimen),
         bundles=lambda w: bundles(w.specimen),
+        tets=lambda w: tet_mesh(w.specimen),
     output:
         validation="results/{specimen}/validation.json",
         table="results/{specimen}/plots/validation_table.png",
     params:
         plots=lambda w, output: Path(output.table).parent,
+        tets=lambda w: tets_arg(w.specimen),
+        fit_config=fit_config(config),
     log:
         "logs/validate/{specimen}.log",
     threads: 1
@@ -17,5 +20,6 @@ rule validate:
     conda:
         "../envs/mechanics.yaml"
     shell:
-        "ddsim validate --fits {input.fits:q} --out {output.validation:q} "
+        "ddsim validate --fits {input.fits:q} --out {output.validation:q} {params.tets} "
+        "--fit-config {params.fit_config:q} "
         "--plots {params.plots:q} {input.bundles:q} > {log:q} 2>&1"

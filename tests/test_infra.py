@@ -93,6 +93,7 @@ def test_dry_run_of_the_default_config():
         "rig": sum(len(s.get("experiments", cfg["cloth_experiments"])) for s in specimens.values() if "world" in s),
         "fit": sum(len(s.get("models", cfg["models"])) for s in specimens.values()),
         "validate": len(specimens),
+        "diagnose": sum("diagnose" in s for s in specimens.values()),
         "report": 1,
         "all": 1,
         "total": counts["total"],

@@ -24,10 +24,11 @@ EXPERIMENTS = {
     "corner_pull_1": {"type": "corner_pull", "variant": 1, "role": "validation"},
     "corner_pull_2": {"type": "corner_pull", "variant": 2, "role": "validation"},
 }
-CLIPS = {"stretch_warp": ["top", "bottom"], "stretch_weft": ["top", "bottom"], "shear": ["top", "bottom"],
+CLIPS = {"stretch_warp": ["top", "bottom"], "stretch_weft": ["top", "bottom"],
+         "shear": ["upper_right", "lower_right", "lower_left", "upper_left"],
          "bend_warp": ["pusher"], "bend_weft": ["pusher"], "corner_pull_1": ["top", "corner"],
          "corner_pull_2": ["top", "corner_left", "corner_right"]}
-CORDS = {"stretch_warp": ["pull"], "stretch_weft": ["pull"], "shear": ["pretension", "shear"],
+CORDS = {"stretch_warp": ["pull"], "stretch_weft": ["pull"], "shear": ["shear"],
          "bend_warp": [], "bend_weft": [], "corner_pull_1": ["corner"], "corner_pull_2": ["left", "right"]}
 
 

@@ -1,10 +1,12 @@
 """The static solver: Newton with line search on the total energy, clips, cords, contact."""
 import numpy as np
+import pytest
 
 from ddsim.cloth.curves import StiffnessCurve
 from ddsim.cloth.mesh import grid_mesh
 from ddsim.cloth.models import CURVES, build_model
-from ddsim.cloth.statics import ClipBC, FrameBC, Scene, SupportPlane
+from ddsim.cloth.statics import ClipBC, FrameBC, PictureFrame, Scene, SupportPlane
+from ddsim.solve import factorize
 
 G = np.array([0.0, 0.0, -9.81])
 
@@ -64,3 +66,91 @@ def test_table_contact_holds_the_sample():
     assert info.converged
     assert np.all(x[on, 2] > -1e-4)               # resting on the table, barely penetrating
     assert x[~on, 2].min() < -0.005                # the overhang sags
+
+
+def picture_frame(n=6, shear=75.0):
+    """A 0.1 m square in a diamond in the x-z plane, its edges held by four hinged bars (pin 0 on
+    top fixed, pin 2 below pulled by the cords of bar 1)."""
+    mesh = grid_mesh(0.1, 0.1, n, n)
+    vals = {"stretch_warp": [150.0], "stretch_weft": [120.0], "shear": [shear], "bend_warp": [6e-6],
+            "bend_weft": [6e-6]}
+    model = build_model("stvk", mesh, values=vals)
+
+    def place(uv):
+        return np.column_stack([(uv[:, 0] - uv[:, 1]) / np.sqrt(2), np.zeros(len(uv)),
+                                -(uv[:, 0] + uv[:, 1]) / np.sqrt(2)])
+
+    corners = np.array([[0.0, 0.0], [0.1, 0.0], [0.1, 0.1], [0.0, 0.1]])
+    clips = []
+    for i in range(4):
+        a, d = corners[i], corners[(i + 1) % 4] - corners[i]
+        t = (mesh.uv - a) @ d / (d @ d)
+        off = np.abs((mesh.uv - a) @ np.array([-d[1], d[0]]))
+        clips.append(ClipBC(np.flatnonzero((off < 1e-12) & (t > -1e-9) & (t < 1 - 1e-9)), i == 1, 0.01))
+    frame = PictureFrame([0, 1, 2, 3], place(corners), 1)
+    scene = Scene(model, place(mesh.uv), 0.2 * mesh.vertex_areas(), clips, [], frame)
+    return mesh, scene
+
+
+def frame_bc(F):
+    return FrameBC([np.eye(4)] * 4, [np.zeros(3), np.asarray(F, float), np.zeros(3), np.zeros(3)], G)
+
+
+def test_picture_frame_derivatives_match_finite_differences():
+    """The frame angle as an unknown: reduced gradient and Hessian (with the second-order terms of the
+    bars' rotation, their weights and the cord's work), the adjoint sensitivities and the force
+    columns, each against central differences or re-solved equilibria."""
+    mesh, sc = picture_frame()
+    F = np.array([0.02, 0.003, -0.8])              # off-plane and sideways parts: taken by the guide
+    bc = frame_bc(F)
+    x, info = sc.solve(bc, sc.rest_xyz.copy())
+    y = sc.to_y(x, bc)
+    assert info.converged and 0.05 < y[-1] < 0.2   # the angle at pin 0 closes by a few degrees
+    assert np.all(x[:, 1] == 0.0)                  # every load lies in the frame's plane
+    # the bars follow the mechanism: pins stay pins, bar lengths kept
+    p = sc.frame.pin_motion(y[-1])[0]
+    for i, k in enumerate(sc.frame.bars):
+        T = sc.frame.poses(y[-1])[i]
+        np.testing.assert_allclose(x[sc.clips[k].vertices], sc.rest_xyz[sc.clips[k].vertices] @ T[:3, :3].T + T[:3, 3],
+                                   rtol=0, atol=1e-15)
+        np.testing.assert_allclose(np.linalg.norm(p[(i + 1) % 4] - p[i]), 0.1, rtol=1e-12)
+    rng = np.random.default_rng(0)
+    y1 = y + 1e-3 * rng.standard_normal(len(y))
+    y1[-1] += 0.05
+    E, g, H = sc.reduced(y1, bc)
+    H = H.toarray()
+    h = 1e-6
+    for j in (0, len(y) // 2, len(y) - 1):
+        e = np.zeros(len(y))
+        e[j] = h
+        Ep, gp, _ = sc.reduced(y1 + e, bc)
+        Em, gm, _ = sc.reduced(y1 - e, bc)
+        assert abs((Ep - Em) / (2 * h) - g[j]) <= 1e-6 * max(abs(g[j]), 1e-3)
+        np.testing.assert_allclose((gp - gm) / (2 * h), H[:, j], atol=1e-7 * np.abs(H[:, j]).max())
+    # dx/dc of the shear control point against a re-solve
+    cols = sc.model.basis_gradients(x, curves=["shear"])["shear"]
+    dx, _ = sc.sensitivities(x, bc, sc.model, cols)
+    c = 1e-3
+    x2, _ = sc.solve(bc, x, sc.model.with_values({**sc.model.values, "shear": np.array([75.0 + c])}))
+    fd = (x2 - x).ravel() / c
+    np.testing.assert_allclose(np.asarray(dx)[:, 0], fd, atol=1e-4 * np.abs(fd).max())
+    # dx/dF of the cord force along -z (the posterior's cord columns)
+    sc.solve(bc, x)
+    lu = factorize(sc.reduced_hessian(x, bc))
+    dxF = sc.B @ lu.solve(sc.force_columns(1) @ np.array([0.0, 0.0, -1.0]))
+    x3, _ = sc.solve(frame_bc(F + [0.0, 0.0, -1e-4]), x)
+    fd = (x3 - x).ravel() / 1e-4
+    np.testing.assert_allclose(dxF, fd, atol=1e-4 * np.abs(fd).max())
+
+
+def test_picture_frame_pure_shear_balances_the_cord():
+    """Without gravity the sample in the frame is in homogeneous pure shear (G_uu = G_vv = 0), so the
+    cord's generalized force F . dp2/dtheta equals the shear stiffness' d/dtheta of
+    A k gamma^2 / 2 with gamma = 2 G_uv = sin theta (notes' St.VK: sigma_uv = k eps_uv)."""
+    mesh, sc = picture_frame(n=4, shear=60.0)
+    bc = FrameBC([np.eye(4)] * 4, [np.zeros(3), np.array([0.0, 0.0, -0.5]), np.zeros(3), np.zeros(3)], np.zeros(3))
+    x, _ = sc.solve(bc, sc.rest_xyz.copy())
+    theta = sc.to_y(x, bc)[-1]
+    A = 0.01
+    work = bc.forces[1] @ sc.frame.pin_motion(theta)[1][2]
+    assert work == pytest.approx(A * 60.0 * np.sin(theta) * np.cos(theta), rel=1e-8)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from ddsim.cloth.experiment import initial_positions
-from ddsim.cloth.statics import ClipBC, Scene
+from ddsim.cloth.statics import ClipBC, FrameBC, Scene
 from ddsim.solve import SolveError
 
 
@@ -34,6 +34,8 @@ def predicted_cord_forces(exp, model, xs):
     sc = exp.scene
     if not sc.driven:
         return None
+    if sc.frame is not None:
+        return frame_cord_forces(exp, model, xs)
     k = sc.driven[0]
     fixed = Scene(model, sc.rest_xyz, sc.mass, [ClipBC(c.vertices, False, c.mass) for c in sc.clips], sc.supports)
     v = sc.clips[k].vertices
@@ -44,6 +46,29 @@ def predicted_cord_forces(exp, model, xs):
         _, g, _ = fixed.total(x, bc, model, hessian=False)
         pull = g.reshape(-1, 3)[v].sum(0)            # dE/dx on the clamped vertices
         out.append(pull - sc.clips[k].mass * bc.gravity)
+    return np.asarray(out)
+
+
+def frame_cord_forces(exp, model, xs):
+    """Force (T, 3) the cords of a picture frame must apply to hold it at its measured angle (the
+    mean turn of the measured bar poses): the cloth is solved with the bars as Dirichlet conditions
+    at that angle, and the force along the measured cord direction whose work along pin 2's path
+    balances the cloth's and the bars' generalized force on the angle."""
+    sc, fr = exp.scene, exp.scene.frame
+    fixed = Scene(model, sc.rest_xyz, sc.mass, [ClipBC(c.vertices, False, c.mass) for c in sc.clips], sc.supports)
+    out = []
+    for f, bc in enumerate(exp.frames):
+        theta = fr.angle_from_poses([bc.poses[k] for k in fr.bars])
+        poses = list(bc.poses)
+        for i, T in enumerate(fr.poses(theta)):
+            poses[fr.bars[i]] = T
+        free = FrameBC(poses, [np.zeros(3)] * len(sc.clips), bc.gravity)
+        x, _ = fixed.solve(free, xs[f], model, label=f"{exp.name} frame {f} (frame angle held)")
+        Q = sc.frame_torque(x, free, model)
+        path = fr.pin_motion(theta)[1][2]
+        F = np.asarray(bc.forces[fr.loaded], float)
+        d = F / np.linalg.norm(F) if np.linalg.norm(F) > 1e-12 else path / np.linalg.norm(path)
+        out.append(Q / float(d @ path) * d)
     return np.asarray(out)
 
 

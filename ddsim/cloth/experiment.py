@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ddsim.cloth.mesh import ClothMesh, conforming_lines, grid_mesh, interpolation_matrix, locate
-from ddsim.cloth.statics import ClipBC, FrameBC, Scene, SupportPlane
+from ddsim.cloth.statics import ClipBC, FrameBC, PictureFrame, Scene, SupportPlane
 
 
 @dataclass
@@ -117,6 +117,48 @@ def _clip_vertices(mesh, bundle, clip, spacing):
     return ids
 
 
+def frame_spec(bundle):
+    """(bar clip indices in pin order, pins (4, 3), loaded clip index) of a picture-frame bundle
+    (`experiment.frame`, docs/formats.md), or None; errors name the field."""
+    spec = bundle.experiment.get("frame")
+    if spec is None:
+        return None
+    where = f"bundle {bundle.experiment.get('name')!r}: experiment.frame"
+    names = [c.name for c in bundle.clips]
+    if not isinstance(spec, dict) or set(spec) != {"bars", "pins_m"}:
+        raise ValueError(f"{where}: expected {{bars, pins_m}}, found {spec!r}")
+    bars = spec["bars"]
+    if not isinstance(bars, list) or len(bars) != 4 or len(set(bars)) != 4 or not all(b in names for b in bars):
+        raise ValueError(f"{where}.bars: expected 4 distinct clip names out of {names}, found {bars!r}")
+    try:
+        pins = np.asarray(spec["pins_m"], dtype=float)
+    except (TypeError, ValueError):
+        pins = np.zeros(0)
+    if pins.shape != (4, 3) or not np.all(np.isfinite(pins)):
+        raise ValueError(f"{where}.pins_m: expected 4 points of 3 coordinates (m), found {spec['pins_m']!r}")
+    pulled = {c.clip for c in bundle.cords}
+    idx = [names.index(b) for b in bars]
+    if len(pulled) != 1 or names.index(next(iter(pulled))) not in idx[1:3]:
+        raise ValueError(f"{where}: the cords must all pull one bar ending at pin 2 ({bars[1]} or {bars[2]}), "
+                         f"found {sorted(pulled)}")
+    try:
+        PictureFrame(idx, pins, names.index(next(iter(pulled))))
+    except ValueError as err:
+        raise ValueError(f"{where}.pins_m: {err}") from None
+    return idx, pins, names.index(next(iter(pulled)))
+
+
+def _frame_bar_vertices(mesh, rest_xyz, pins, i, spacing):
+    """Fitting-mesh vertices on the clamp line of frame bar i: the segment from pin i (included)
+    to pin i+1 (excluded), in the rest placement."""
+    a, b = pins[i], pins[(i + 1) % 4]
+    d = b - a
+    t = (rest_xyz - a) @ d / (d @ d)
+    off = np.linalg.norm(rest_xyz - a - t[:, None] * d, axis=1)
+    tol = 1e-3 * spacing
+    return np.flatnonzero((off <= tol) & (t * np.linalg.norm(d) >= -tol) & ((1 - t) * np.linalg.norm(d) > tol))
+
+
 def static_pose(poses, position_noise):
     """A clip that is held still is measured with noise in every frame: pinning the sample to each
     noisy pose biases the fit (a per-frame error in a boundary condition is not averaged out by the
@@ -141,9 +183,17 @@ def build_experiment(bundle, model_factory, divisions: int, frame_step: int = 1)
     mass = bundle.specimen["areal_density_kg_m2"] * mesh.vertex_areas()
 
     driven_names = {c.clip for c in bundle.cords}
+    fspec = frame_spec(bundle)
+    on_bar = {}
+    if fspec is not None:             # a frame's clamp lines run through its pins
+        for i, k in enumerate(fspec[0]):
+            on_bar[k] = _frame_bar_vertices(mesh, rest_xyz, fspec[1], i, spacing)
     clips, taken = [], np.zeros(mesh.n_vertices, bool)
-    for c in bundle.clips:
+    for k, c in enumerate(bundle.clips):
         ids = _clip_vertices(mesh, bundle, c, spacing)
+        if k in on_bar:               # its clamp line, and the strip it holds, but not another bar's line
+            others = np.concatenate([v for j, v in on_bar.items() if j != k])
+            ids = np.setdiff1d(np.union1d(on_bar[k], ids), others)
         ids = ids[~taken[ids]]
         taken[ids] = True
         clips.append(ClipBC(ids, c.name in driven_names, float(c.mass_kg)))
@@ -152,7 +202,13 @@ def build_experiment(bundle, model_factory, divisions: int, frame_step: int = 1)
                              None if s.edge_normal is None else np.asarray(s.edge_normal, float))
                 for s in bundle.supports]
     model = model_factory(mesh, float(bundle.specimen.get("warp_angle_rad", 0.0)))
-    scene = Scene(model, rest_xyz, mass, clips, supports)
+    frame = None if fspec is None else PictureFrame(fspec[0], fspec[1], fspec[2])
+    for k in (fspec[0] if fspec else []):
+        if len(clips[k].vertices) < 2:
+            raise ValueError(f"bundle {bundle.experiment.get('name')!r}: experiment.frame: bar "
+                             f"{bundle.clips[k].name!r} holds {len(clips[k].vertices)} fitting-mesh vertices "
+                             f"(pins_m off the sample's edge?)")
+    scene = Scene(model, rest_xyz, mass, clips, supports, frame)
 
     T = bundle.n_frames
     fids = np.arange(0, T, max(1, frame_step))
@@ -162,7 +218,7 @@ def build_experiment(bundle, model_factory, divisions: int, frame_step: int = 1)
     cords = {}
     for cord in bundle.cords:
         cords.setdefault(names.index(cord.clip), []).append((cord.tension_N[fids], cord.direction[fids]))
-    poses = [static_pose(c.poses, bundle.noise.get("position_m", 0.0)) if not clips[k].driven else c.poses
+    poses = [static_pose(c.poses, bundle.noise.get("position_m", 0.0)) if k in scene.dirichlet else c.poses
              for k, c in enumerate(bundle.clips)]
     frames = []
     for n, f in enumerate(fids):
@@ -183,7 +239,7 @@ def build_experiment(bundle, model_factory, divisions: int, frame_step: int = 1)
     S = interpolation_matrix(mesh, pts)
     exp = bundle.experiment
     labels = [bundle.frame_labels[f] for f in fids] if bundle.frame_labels else [""] * len(fids)
-    fixed = [k for k, c in enumerate(clips) if not c.driven]
+    fixed = scene.dirichlet
     invariant = (len(fixed) == 1 and not supports and proj is None
                  and all(np.array_equal(p[0], p[-1]) for k, p in enumerate(poses) if k in fixed))
     return Experiment(exp["name"], exp.get("type", ""), exp.get("role", "fit"), exp.get("direction"),
@@ -197,9 +253,7 @@ def initial_positions(exp: Experiment, f: int, previous=None, previous_bc=None):
     sc = exp.scene
     x = sc.rest_xyz.copy() if previous is None else previous.copy()
     ref = previous_bc.poses if previous_bc is not None else [np.eye(4)] * len(sc.clips)
-    for k, clip in enumerate(sc.clips):
-        if not clip.driven:
-            M = np.asarray(exp.frames[f].poses[k]) @ np.linalg.inv(np.asarray(ref[k]))
-            x = x @ M[:3, :3].T + M[:3, 3]
-            break
+    for k in sc.dirichlet[:1]:
+        M = np.asarray(exp.frames[f].poses[k]) @ np.linalg.inv(np.asarray(ref[k]))
+        x = x @ M[:3, :3].T + M[:3, 3]
     return x

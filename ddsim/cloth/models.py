@@ -20,6 +20,7 @@ from ddsim.cloth.mesh import ClothMesh
 
 CURVES = ("stretch_warp", "stretch_weft", "shear", "bend_warp", "bend_weft")
 MODELS = ("spring", "soft_constraints", "stvk")
+ALL_MODELS = MODELS + ("wang",)        # "wang": ddsim.cloth.wang (tabulated membrane, its own curves)
 MEMBRANE = CURVES[:3]
 BENDING = CURVES[3:]
 
@@ -171,8 +172,11 @@ def _hinge_terms(mesh, uvw, areas):
 
 def build_model(name: str, mesh: ClothMesh, warp_angle: float = 0.0, curves=None, values=None) -> ClothModel:
     """Assemble the energy terms of model `name` on `mesh` (uv in the sample frame)."""
+    if name == "wang":              # Wang et al. 2011 tables (ddsim.cloth.wang): same interface
+        from ddsim.cloth.wang import build_wang
+        return build_wang(mesh, warp_angle, curves, values)
     if name not in MODELS:
-        raise ValueError(f"unknown model {name!r}; expected one of {MODELS}")
+        raise ValueError(f"unknown model {name!r}; expected one of {MODELS + ('wang',)}")
     uvw = _warp_frame(mesh.uv, warp_angle)
     tris = mesh.triangles
     areas = np.abs(mesh.areas())

@@ -34,8 +34,8 @@ STAGES = (("stretch", ("stretch_warp", "stretch_weft"), ("stretch",)),
 DEFAULTS = {
     "baseline": {"model": "stvk", "isotropic": True, "bending_isotropic": True},
     "divisions": 8, "frames_per_experiment": 0, "folds": 3, "alpha": 1e-3, "min_gain": 0.15, "z": 3.0,
-    "max_findings": 3, "max_candidates": 3, "patch_radius_m": [0.015, 0.025], "patch_grid": 9,
-    "max_iter": 12, "bootstrap": 400, "seed": 0,
+    "max_findings": 3, "max_candidates": 3, "patch_radius_m": [0.02, 0.03], "patch_grid": 9,
+    "max_iter": 10, "bootstrap": 400, "seed": 0,
 }
 
 
@@ -138,7 +138,7 @@ def patch_scan(data, spec, ev, weights, opts):
         sim = ev.sims[e.name]
         W = np.where(e.weight > 0, e.weight, 0.0) / sigma(e) ** 2 * weights[e.name]
         m = scaled_model(e.scene.model, spec)
-        mem = [t for t in m.terms if t.curve in cand.MEMBRANE]
+        mem = [t for t in m.terms if t.curve in cand.MEMBRANE + cand.BENDING]
         for f, x in enumerate(sim.xs):
             bc = e.frames[f]
             from ddsim.diagnose.model import Extended, frame_bc
@@ -225,33 +225,45 @@ def score_statistic_sets(ev_ext, ev_cur):
 # --- cross-validation ---------------------------------------------------------------------------
 
 def heldout(data, spec, opts, weights, fold_of, label):
-    """Fit on all folds but one and predict it, for every fold: per held-out frame the weighted
-    whitened SSE, the raw errors (m) of the points kept by the robust fit, and the fit time."""
+    """Leave one block of frames out, for every block: the model refitted without it (one
+    Gauss-Newton step from the full-data fit `spec` on the other blocks' rows, a linearized refit)
+    and simulated to predict it. Returns per held-out frame the weighted whitened SSE, the raw
+    errors (m) of the points the robust fit kept, and the time."""
+    t0 = time.time()
+    ev = evaluate(data, spec, data.masks(), weights, jacobian=True)
+    if ev is None or ev.J is None:
+        return None
+    q = spec.pack()
+    from ddsim.diagnose.fitting import _bounds
+    lo, hi = _bounds(spec)
+    fold_rows = np.array([fold_of[data.exps[i].name][f] for i, f in zip(ev.row_exp, ev.row_frame)])
     K = int(opts["folds"])
-    per_frame, dists, seconds = [], {}, 0.0
+    per_frame, dists = [], {}
     for k in range(K):
-        train = {n: fold_of[n] != k for n in fold_of}
+        tr = fold_rows != k
+        J, r = ev.J[tr], ev.r[tr]
+        A = J.T @ J
+        D = np.diag(np.maximum(np.diag(A), 1e-12 * max(np.max(np.diag(A), initial=0.0), 1e-30)))
+        step = -np.linalg.solve(A + 1e-6 * D, J.T @ r)
+        fitted = spec.unpack(np.clip(q + step, lo, hi))
         test = {n: fold_of[n] == k for n in fold_of}
-        t0 = time.time()
-        try:
-            fitted, _, _, _ = refit(data, spec, train, opts, weights=weights, robust=False)
-        except RuntimeError as err:
-            log(f"  {label} fold {k}: fit failed ({err})")
-            return None
-        seconds += time.time() - t0
-        ev = evaluate(data, fitted, test, weights, jacobian=False)
-        if ev is None:
+        evt = evaluate(data, fitted, test, weights, jacobian=False)
+        if evt is None:
+            log(f"  {label} fold {k}: the refitted model does not simulate")
             return None
         for e in data.exps:
-            R = ev.per_exp[e.name]
+            R = evt.per_exp[e.name]
             W = np.where(e.weight > 0, e.weight, 0.0) * weights[e.name]
             for f in np.flatnonzero(test[e.name]):
                 z = np.nan_to_num(R[f]) / sigma(e)
-                per_frame.append((e.name, int(f), float(np.sum(W[f] * np.sum(z ** 2, -1)))))
+                # (sse, its expectation from the noise alone: sum of weights x coordinates)
+                per_frame.append((e.name, int(f), float(np.sum(W[f] * np.sum(z ** 2, -1))),
+                                  float(np.sum(W[f]) * R.shape[-1])))
                 keep = W[f] >= 0.5
                 d = np.linalg.norm(np.nan_to_num(R[f]), axis=-1)[keep & (e.weight[f] > 0)]
                 dists.setdefault(e.name, []).append(d)
-    return {"frames": per_frame, "dist": {n: np.concatenate(v) for n, v in dists.items()}, "seconds": seconds}
+    return {"frames": per_frame, "dist": {n: np.concatenate(v) for n, v in dists.items()},
+            "seconds": time.time() - t0}
 
 
 def _rms(dist, names):
@@ -259,35 +271,46 @@ def _rms(dist, names):
     return float(np.sqrt(np.mean(d ** 2))) if d.size else 0.0
 
 
+def _excess_gain(a, b, noise):
+    """1 - (model error after) / (model error before), model error = sqrt(SSE - noise expectation)."""
+    ea, eb = float(np.sum(a - noise)), float(np.sum(b - noise))
+    return float(1.0 - np.sqrt(max(eb, 0.0) / ea)) if ea > 0 else 0.0
+
+
 def compare(before, after, opts, rng):
-    """Held-out gain of `after` over `before`: RMS error ratio, paired z over frames, bootstrap CI."""
+    """Held-out gain of `after` over `before` on the experiments whose held-out error it changes:
+    the fraction of the model error (the held-out error beyond what the position noise alone
+    gives) that it removes, with a bootstrap interval over frames; the plain RMS ratio beside it;
+    the paired z of the per-frame improvement."""
     a = np.array([f[2] for f in before["frames"]])
     b = np.array([f[2] for f in after["frames"]])
+    noise = np.array([f[3] for f in before["frames"]])
     d = a - b
     n = len(d)
     z = float(d.mean() / (d.std(ddof=1) / np.sqrt(n))) if n > 1 and d.std() > 0 else 0.0
-    # the experiments the extension explains: those whose held-out error it changes noticeably
     names = sorted({f[0] for f in before["frames"]})
     change = {m: abs(sum(x[2] for x in before["frames"] if x[0] == m) - sum(x[2] for x in after["frames"] if x[0] == m))
               for m in names}
     top = max(change.values(), default=0.0)
     affected = [m for m in names if change[m] >= 0.1 * top] if top > 0 else names
+    sel = np.array([f[0] in affected for f in before["frames"]])
     rms_a, rms_b = _rms(before["dist"], affected), _rms(after["dist"], affected)
     all_a, all_b = _rms(before["dist"], names), _rms(after["dist"], names)
-    gain = float(1.0 - rms_b / rms_a) if rms_a > 0 else 0.0
-    sel = np.array([f[0] in affected for f in before["frames"]])
-    boots = []
+    gain = _excess_gain(a[sel], b[sel], noise[sel])
     idx = np.flatnonzero(sel)
-    for _ in range(int(opts["bootstrap"])):
-        i = rng.choice(idx, len(idx)) if len(idx) else idx
-        boots.append(1.0 - np.sqrt(b[i].sum() / max(a[i].sum(), 1e-300)))
+    boots = [_excess_gain(a[i], b[i], noise[i]) for i in
+             (rng.choice(idx, len(idx)) for _ in range(int(opts["bootstrap"])))] if len(idx) else []
     lo, hi = np.percentile(boots, [5, 95]) if boots else (gain, gain)
+    frac = float(np.sum(a[sel]) / max(np.sum(noise[sel]), 1e-300))
     return {"gain": gain, "z": z, "gain_ci90": [float(lo), float(hi)], "experiments": affected,
             "before_mm": rms_a * 1e3, "after_mm": rms_b * 1e3,
+            "gain_rms": float(1.0 - rms_b / rms_a) if rms_a > 0 else 0.0,
+            "before_over_noise": frac,
             "gain_all_experiments": float(1.0 - all_b / all_a) if all_a > 0 else 0.0,
             "before_all_mm": all_a * 1e3, "after_all_mm": all_b * 1e3,
             "per_experiment_mm": {m: [_rms(before["dist"], [m]) * 1e3, _rms(after["dist"], [m]) * 1e3] for m in names},
-            "before_whitened_sse": float(a.sum()), "after_whitened_sse": float(b.sum())}
+            "before_whitened_sse": float(a.sum()), "after_whitened_sse": float(b.sum()),
+            "noise_whitened_sse": float(noise.sum())}
 
 
 def bic(cost, n_obs, k):
@@ -365,7 +388,8 @@ def diagnose(bundles, cfg=None, progress=True):
                   and ev_bic["bic_after"] < ev_bic["bic_before"])
             r.update({"tested": True, "heldout": cmp, **ev_bic, "significant": bool(ok), "threshold_p": alpha,
                       "fit_seconds": time.time() - t0})
-            log(f"  {cause}: held-out {cmp['before_mm']:.3f} -> {cmp['after_mm']:.3f} mm (gain {cmp['gain']:.1%}, "
+            log(f"  {cause}: held-out {cmp['before_mm']:.3f} -> {cmp['after_mm']:.3f} mm (gain {cmp['gain']:.1%} of the "
+                f"model error, {cmp['gain_rms']:.1%} RMS, "
                 f"z {cmp['z']:.1f}), BIC {ev_bic['bic_before']:.1f} -> {ev_bic['bic_after']:.1f}: "
                 f"{'kept' if ok else 'rejected'}")
             results.append((cmp["gain"] if ok else -np.inf, cause, fitted, cv, r))
@@ -378,7 +402,7 @@ def diagnose(bundles, cfg=None, progress=True):
         findings.append(Finding(cause, fitted, r, current_cv, cv))
         done.add(cause)
         spec, current_cv = fitted, cv
-    final_ev = evaluate(data, spec, data.masks(), weights, jacobian=False)
+    final_ev = evaluate(data, spec, data.masks(), weights, jacobian=False) or baseline_ev
     out = {
         "specimen": bundles[0].specimen.get("name", ""),
         "baseline": {"model": b["model"], "options": {"isotropic": b["isotropic"],
@@ -411,7 +435,8 @@ def _finding_json(f: Finding, data):
            "extended_model": {"adds": cand.DESCRIPTIONS[f.cause], "parameters": f.spec.to_json()},
            "heldout_error_before": {"mm": cmp["before_mm"]},
            "heldout_error_after": {"mm": cmp["after_mm"]},
-           "gain": cmp["gain"], "gain_ci90": cmp["gain_ci90"], "fit_seconds": ev["fit_seconds"]}
+           "gain": cmp["gain"], "gain_ci90": cmp["gain_ci90"], "gain_rms": cmp["gain_rms"],
+           "gain_experiments": cmp["experiments"], "fit_seconds": ev["fit_seconds"]}
     s = f.spec
     if f.cause == "heterogeneity":
         out["location"] = {"center_m": [float(c) for c in s.patch["center"]], "radius_m": float(s.patch["radius"]),

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ddsim.cloth.models import MEMBRANE
+from ddsim.cloth.models import BENDING, MEMBRANE  # noqa: F401  (re-exported for the scan)
 
 CAUSES = ("hysteresis", "strain_stiffening", "anisotropy", "poisson_coupling", "bending_nonlinearity",
           "bending_anisotropy", "rate_dependence", "heterogeneity", "force_sensor_offset", "time_offset")
@@ -19,7 +19,7 @@ DESCRIPTIONS = {
     "bending_nonlinearity": "one more control point on the bending curves at the largest curvature reached",
     "bending_anisotropy": "separate warp and weft bending curves",
     "rate_dependence": "Kelvin-Voigt viscous membrane stress eta d eps/dt (eta in N s/m)",
-    "heterogeneity": "membrane stiffness times 1 + a inside a disc (centre and radius from a scan)",
+    "heterogeneity": "membrane and bending stiffness times 1 + a inside a disc (centre and radius from a scan)",
     "force_sensor_offset": "a bias (N) per load cell, subtracted from its readings",
     "time_offset": "the force stream shifted in time against the geometry (s)",
 }

@@ -38,13 +38,15 @@ class Evaluation:
     per_exp: dict                 # name -> (T, P, d) raw residual (m), NaN where unobserved
     sims: dict                    # name -> Sim
     index: list                   # (exp name, frame, point) for each point block of r
+    row_exp: np.ndarray = None    # per entry of r: experiment index and frame
+    row_frame: np.ndarray = None
 
 
 def evaluate(data: Data, spec: Spec, masks, weights=None, jacobian=True):
     """Residuals of `spec` on the masked frames (all frames are simulated: history matters).
     weights: robust weights {name: (T, P)}; returns None if a simulation fails."""
-    rs, Js, per, sims, index = [], [], {}, {}, []
-    for e in data.exps:
+    rs, Js, per, sims, index, rexp, rfr = [], [], {}, {}, [], [], []
+    for ie, e in enumerate(data.exps):
         data.n_sims += 1
         sim = safe_simulate(e, data.streams[e.name], spec, data.cache, jacobian)
         if isinstance(sim, Exception):
@@ -71,6 +73,9 @@ def evaluate(data: Data, spec: Spec, masks, weights=None, jacobian=True):
         sw = np.sqrt(Wm)[..., None]
         Rz = np.where(obs[..., None], R, 0.0) * sw
         rs.append(Rz[m].ravel())
+        fr = np.broadcast_to(np.arange(len(m))[:, None, None], Rz.shape)[m].ravel()
+        rfr.append(fr)
+        rexp.append(np.full(len(fr), ie))
         if J is not None:
             Jz = np.where(obs[..., None, None], J, 0.0) * sw[..., None]
             Js.append(Jz[m].reshape(-1, J.shape[-1]))
@@ -78,7 +83,7 @@ def evaluate(data: Data, spec: Spec, masks, weights=None, jacobian=True):
             index.extend((e.name, int(f), p) for p in range(R.shape[1]))
     r = np.concatenate(rs)
     Jall = np.concatenate(Js) if (jacobian and Js) else None
-    return Evaluation(r, Jall, per, sims, index)
+    return Evaluation(r, Jall, per, sims, index, np.concatenate(rexp), np.concatenate(rfr))
 
 
 def huber_weights(data: Data, per: dict, c=HUBER):

@@ -9,11 +9,13 @@ and a score test on the baseline's residuals needs only the Jacobian columns the
   untying it is the `anisotropy` / `bending_anisotropy` extension.
 - knots: an inserted control point (`strain_stiffening`, `bending_nonlinearity`).
 - friction s (N/m): internal friction of the membrane, a Dahl-type element whose state h in
-  [-1, 1] follows the loading direction of the measured load program; energy s h sum A |eps|.
+  [-1, 1] follows the loading direction of the measured load program; a stress s h sgn(eps)
+  per strain component: energy s h sum A tanh(eps_prev / e0) eps (the sign from the previous
+  frame, so the term adds no negative stiffness).
 - viscosity eta (N s/m): Kelvin-Voigt stress eta d eps/dt, backward Euler between frames:
   energy eta / (2 dt) sum A (eps - eps_prev)^2 (the previous frame's simulated strain).
 - poisson k (N/m): the warp-weft coupling k G_uu G_vv the diagonalized St.VK leaves out.
-- patch a: membrane stiffness times 1 + a b(u) with b a smooth disc of given centre and radius.
+- patch a: membrane and bending stiffness times 1 + a b(u), b a smooth disc of given centre and radius.
 - bias b (N) per load cell: the cord pulls with (reading - b).
 - time_offset d (s): the force reading at time t is the force at t + d.
 """
@@ -218,10 +220,13 @@ def frame_bc(exp, st: Streams, f, spec: Spec):
 
 def interp_slope(tq, t, T):
     """Slope of the piecewise-linear interpolant of (t, T) at tq (0 outside the samples)."""
-    if len(t) < 2 or tq <= t[0] or tq >= t[-1]:
+    if len(t) < 2 or tq < t[0] or tq > t[-1]:
         return 0.0
-    i = int(np.searchsorted(t, tq, side="right") - 1)
-    return float((T[i + 1] - T[i]) / (t[i + 1] - t[i]))
+    slopes = np.diff(T) / np.diff(t)
+    j = int(np.argmin(np.abs(t - tq)))
+    if abs(t[j] - tq) <= 1e-9 * max(1.0, abs(tq)):       # on a sample: the mean of the two sides
+        return float(np.mean(slopes[max(j - 1, 0):j + 1]))
+    return float(slopes[int(np.searchsorted(t, tq, side="right") - 1)])
 
 
 def force_jacobian(exp, st: Streams, f, spec: Spec):
@@ -252,13 +257,13 @@ def _centres(model, elems):
 
 
 def scaled_model(model: ClothModel, spec: Spec) -> ClothModel:
-    """The baseline model with the spec's values and, for a patch, membrane weights times 1 + a b."""
+    """The baseline model with the spec's values and, for a patch, its weights times 1 + a b."""
     m = model.with_curves(spec.resolved_curves(), spec.resolved_values())
     if spec.patch is None or spec.patch["amp"] == 0.0:
         return m
     terms = []
     for t in m.terms:
-        if t.curve in MEMBRANE:
+        if t.curve in MEMBRANE + BENDING:
             b = patch_field(_centres(m, t.elems), spec.patch["center"], spec.patch["radius"])
             t = replace(t, weight=t.weight * (1.0 + spec.patch["amp"] * b))
         terms.append(t)
@@ -296,11 +301,10 @@ class Extended:
             w = t.weight
             d1 = np.zeros_like(eps)
             d2 = np.zeros_like(eps)
-            if fr * self.h != 0.0:
-                a = np.sqrt(eps ** 2 + ABS_EPS ** 2)
-                add_E += fr * self.h * float(w @ (a - ABS_EPS))
-                d1 += fr * self.h * w * eps / a
-                d2 += fr * self.h * w * ABS_EPS ** 2 / a ** 3
+            if fr * self.h != 0.0 and self.prev is not None:
+                c = np.tanh(self.prev[id(t)] / ABS_EPS)
+                add_E += fr * self.h * float(w @ (c * eps))
+                d1 += fr * self.h * w * c
             if vi != 0.0:
                 de = eps - self.prev[id(t)]
                 add_E += 0.5 * vi / self.dt * float(w @ de ** 2)
@@ -346,14 +350,20 @@ class Extended:
         -eta/dt sum_e w_e ge_e (ge_prev_e . dx_prev_e)."""
         s = self.spec
         out = np.zeros((self.m.n_dof, dx_prev.shape[1]))
-        if not (s.viscosity and self.dt and self.prev is not None and prev_grads is not None):
+        vi = s.viscosity / self.dt if (s.viscosity and self.dt) else 0.0
+        fr = s.friction * self.h if s.friction else 0.0
+        if (vi == 0.0 and fr == 0.0) or self.prev is None or prev_grads is None:
             return out
         M = self._strains(x)
         for t in self.membrane:
             ge = M[id(t.measure)][1]
             _, _, dof = self.m._scatter(t.elems, None)
             a = np.einsum("nk,nkq->nq", prev_grads[id(t)], dx_prev[dof])       # (n, nq)
-            contrib = -(s.viscosity / self.dt) * t.weight[:, None, None] * ge[:, :, None] * a[:, None, :]
+            # viscosity: d/dx_prev of eta/dt (eps - eps_prev) ge; friction: of s h tanh(eps_prev/e0) ge
+            coef = -vi * np.ones(len(t.weight))
+            if fr:
+                coef = coef + fr / ABS_EPS / np.cosh(self.prev[id(t)] / ABS_EPS) ** 2
+            contrib = (coef * t.weight)[:, None, None] * ge[:, :, None] * a[:, None, :]
             np.add.at(out, dof.ravel(), contrib.reshape(-1, dx_prev.shape[1]))
         return out
 
@@ -372,10 +382,10 @@ class Extended:
 
         if s.friction is not None:
             pairs = []
-            for t in self.membrane:
-                eps, ge, _ = M[id(t.measure)]
-                eps = eps - t.rest
-                pairs.append((t.elems, (self.h * t.weight * eps / np.sqrt(eps ** 2 + ABS_EPS ** 2))[:, None] * ge))
+            if self.prev is not None:
+                for t in self.membrane:
+                    _, ge, _ = M[id(t.measure)]
+                    pairs.append((t.elems, (self.h * t.weight * np.tanh(self.prev[id(t)] / ABS_EPS))[:, None] * ge))
             out["friction"] = col(pairs)
         if s.viscosity is not None:
             pairs = []
@@ -396,10 +406,11 @@ class Extended:
             out["poisson"] = col(pairs)
         if s.patch is not None:
             # d/da of sum w (1 + a b) Psi(eps): the membrane energy gradient with weights w b
-            terms = [replace(t, weight=t.weight * patch_field(_centres(self.m, t.elems), s.patch["center"],
-                                                                 s.patch["radius"]) / (1.0 + s.patch["amp"] *
-                     patch_field(_centres(self.m, t.elems), s.patch["center"], s.patch["radius"])))
-                     for t in self.m.terms if t.curve in MEMBRANE]
+            terms = []
+            for t in self.m.terms:
+                if t.curve in MEMBRANE + BENDING:
+                    b = patch_field(_centres(self.m, t.elems), s.patch["center"], s.patch["radius"])
+                    terms.append(replace(t, weight=t.weight * b / (1.0 + s.patch["amp"] * b)))
             bm = ClothModel(self.m.name, self.m.mesh, terms, self.m.curves, self.m.values, self.m.warp_angle,
                             self.m._pattern)
             out["patch"] = bm.energy(x, hessian=False)[1]
@@ -445,9 +456,14 @@ def simulate(exp, st: Streams, spec: Spec, cache=None, jacobian=True, tol=1e-9):
         dt = float(st.times[f] - st.times[f - 1]) if f > 0 else None
         model = Extended(base, spec, h=float(st.dahl[f]), dt=dt if dt and dt > 0 else None, prev=prev_strain)
         x0 = cache.get((exp.name, f)) if cache is not None else None
-        if x0 is None:
-            x0 = initial_positions(exp, f, x_prev, bc_prev)
-        x, _ = sc.solve(bc, x0, model, tol=tol, label=f"{exp.name} frame {f}")
+        fresh = initial_positions(exp, f, x_prev, bc_prev)
+        try:
+            x, _ = sc.solve(bc, fresh if x0 is None else x0, model, tol=tol, label=f"{exp.name} frame {f}")
+        except SolveError:
+            if x0 is None:
+                raise
+            # a cached start from another model can sit in another basin: start from the previous frame
+            x, _ = sc.solve(bc, fresh, model, tol=tol, label=f"{exp.name} frame {f}")
         if cache is not None:
             cache[(exp.name, f)] = x
         xs.append(x)
@@ -455,7 +471,7 @@ def simulate(exp, st: Streams, spec: Spec, cache=None, jacobian=True, tol=1e-9):
         if jacobian and nq:
             dp, dx_prev = _frame_jacobian(exp, st, f, spec, model, bc, x, layout, prev_grads, dx_prev)
             Js.append(dp)
-            prev_grads = model.strain_gradients(x) if spec.viscosity else None
+            prev_grads = model.strain_gradients(x) if (spec.viscosity or spec.friction) else None
         prev_strain = model.strain_snapshot(x)
         x_prev, bc_prev = x, bc
     J = np.asarray(Js) if (jacobian and nq) else None

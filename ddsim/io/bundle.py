@@ -51,6 +51,7 @@ class Probe:
     reading: np.ndarray | None = None           # (T,) raw sensor reading (sensor units, see meta)
     calibration: np.ndarray | None = None       # (K, 2) rows (reading, force N), increasing
     shaft_markers: np.ndarray | None = None     # (T, 2, 3) the two observed shaft markers (m)
+    info: dict = field(default_factory=dict)    # reading_units, shaft_marker_offsets_m (m behind the tip)
 
 
 @dataclass

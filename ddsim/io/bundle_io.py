@@ -15,13 +15,15 @@ import jsonschema
 import numpy as np
 
 from .atomic import atomic_dir, atomic_savez, atomic_write_json, to_jsonable
-from .bundle import UNITS, Bundle, Clip, Cord, Markers, Support, Tracked
+from .bundle import UNITS, Bundle, Clip, Cord, Markers, Probe, Support, Tracked
 
 SCHEMA_DIR = Path(__file__).parent / "schemas"
 BUNDLE_JSON = "bundle.json"
 ARRAYS_NPZ = "arrays.npz"
 TOL = 1e-6                    # rigidity of clip poses, unit length of directions and normals
 MIN_EXTENT_M, MAX_EXTENT_M = 1e-3, 10.0
+MAX_PROBE_RADIUS_M = 0.5      # a disc radius above this is a probe measured in millimetres
+PROBE_OPTIONAL = ("reading", "calibration", "shaft_markers")
 
 
 class FormatError(ValueError):
@@ -212,8 +214,8 @@ def _check_doc(doc, label):
     for k, want in UNITS.items():
         if doc["units"][k] != want:
             raise BundleError(label, f"units.{k}", f"wrong units: units.{k} is {doc['units'][k]!r}, expected {want!r}")
-    for group in ("clips", "cords"):
-        names = [c["name"] for c in doc[group]]
+    for group in ("clips", "cords", "probes"):
+        names = [c["name"] for c in doc.get(group, [])]
         for i, n in enumerate(names):
             if n in names[:i]:
                 raise BundleError(label, f"{group}[{i}].name", f"{n!r} is used twice")
@@ -226,11 +228,28 @@ def _check_doc(doc, label):
             bad = _first_non_unit(np.array(s[key])) if key in s else None
             if bad:
                 raise BundleError(label, f"supports[{i}].{key}", _not_unit(bad[1]))
+    solid = doc["specimen"]["kind"] == "solid"
+    for i, probe in enumerate(doc.get("probes", [])):
+        if not solid:
+            raise BundleError(label, f"probes[{i}]", "probes are only for solid specimens (specimen.kind 'solid')")
+        if probe["radius_m"] > MAX_PROBE_RADIUS_M:
+            raise BundleError(label, f"probes[{i}].radius_m", f"{probe['radius_m']:g} m is above {MAX_PROBE_RADIUS_M:g} m; "
+                              "looks like millimetres written as metres (lengths must be in m)")
+        has = set(probe["arrays"])
+        if ("reading" in has) != ("calibration" in has):
+            missing = "calibration" if "reading" in has else "reading"
+            raise BundleError(label, f"probes[{i}].arrays", f"lists {'reading' if missing == 'calibration' else 'calibration'} "
+                              f"but not {missing} (a raw reading comes with its calibration table)")
+        if ("shaft_marker_offsets_m" in probe) != ("shaft_markers" in has):
+            raise BundleError(label, f"probes[{i}].shaft_marker_offsets_m",
+                              "shaft_markers and shaft_marker_offsets_m go together")
     geometry, markers = doc["geometry"], doc.get("markers")
     if geometry == "markers" and markers is None:
         raise BundleError(label, "markers", "missing field (geometry is 'markers')")
     if geometry == "tracked" and markers is not None:
         raise BundleError(label, "markers", "present but geometry is 'tracked'")
+    if solid and markers is not None and markers["dim"] != 3:
+        raise BundleError(label, "markers.dim", f"{markers['dim']}, expected 3 for a solid specimen")
     if markers is not None and markers["dim"] == 3:
         for key in ("plane_origin", "plane_axes"):
             if key in markers:
@@ -251,23 +270,29 @@ def _check_arrays(doc, arrays, label) -> dict:
     if steps.size:
         i = int(steps[0]) + 1
         A.fail("time_s", f"not strictly increasing at index {i} ({t[i]:g} after {t[i - 1]:g})")
-    uv = A.get("rest_uv", ("V", 2))
-    if len(uv) < 3:
-        A.fail("rest_uv", f"{len(uv)} vertices, expected at least 3")
-    extent = float(np.ptp(uv, axis=0).max())
+    solid = doc["specimen"]["kind"] == "solid"
+    # cloth measures extents in material coordinates; a solid has none and uses its rest placement
+    ref = "rest_xyz" if solid else "rest_uv"
+    if solid and "rest_uv" in arrays:
+        A.fail("rest_uv", "solid specimens have no material (u, v) coordinates; give rest_xyz only")
+    if not solid:
+        A.get("rest_uv", ("V", 2))
+    xyz = A.get("rest_xyz", ("V", 3))
+    if len(xyz) < 3:
+        A.fail(ref, f"{len(xyz)} vertices, expected at least 3")
+    extent = float(np.ptp(A.out[ref], axis=0).max())
     if extent > MAX_EXTENT_M:
-        A.fail("rest_uv", f"extent {extent:g} m is above {MAX_EXTENT_M:g} m; looks like millimetres "
-                          "written as metres (lengths must be in m)")
+        A.fail(ref, f"extent {extent:g} m is above {MAX_EXTENT_M:g} m; looks like millimetres "
+                    "written as metres (lengths must be in m)")
     if extent < MIN_EXTENT_M:
-        A.fail("rest_uv", f"extent {extent:g} m is below 1 mm; looks like a unit error (lengths must be in m)")
-    A.get("rest_xyz", ("V", 3))
+        A.fail(ref, f"extent {extent:g} m is below 1 mm; looks like a unit error (lengths must be in m)")
     tri = A.get("triangles", ("F", 3), "int")
-    V = len(uv)
+    V = len(xyz)
     if len(tri) == 0:
         A.fail("triangles", "no triangles")
     if tri.min() < 0 or tri.max() >= V:
         bad = int(tri.min()) if tri.min() < 0 else int(tri.max())
-        A.fail("triangles", f"vertex index {bad} out of range [0, {V}) (V={V} from rest_uv)")
+        A.fail("triangles", f"vertex index {bad} out of range [0, {V}) (V={V} from {ref})")
     degenerate = np.flatnonzero((tri[:, 0] == tri[:, 1]) | (tri[:, 1] == tri[:, 2]) | (tri[:, 0] == tri[:, 2]))
     if degenerate.size:
         A.fail("triangles", f"triangle {int(degenerate[0])} repeats a vertex: {tri[degenerate[0]].tolist()}")
@@ -284,12 +309,30 @@ def _check_arrays(doc, arrays, label) -> dict:
                                         "(NaN is allowed only where confidence is 0)")
     else:
         m = doc["markers"]
-        A.get("markers_rest_uv", ("M", 2))
+        rest = "markers_rest_xyz" if solid else "markers_rest_uv"
+        A.get(rest, ("M", 3 if solid else 2))
         A.get("markers_observed", ("T", "M", m["dim"]), nan_ok=True)
         M = A.dims["M"][0]
         if len(m["names"]) != M:
             raise BundleError(Path(label).with_name(BUNDLE_JSON), "markers.names",
-                              f"{len(m['names'])} names, expected M={M} (markers_rest_uv)")
+                              f"{len(m['names'])} names, expected M={M} ({rest})")
+
+    if "tetrahedra" in arrays:
+        if not solid:
+            A.fail("tetrahedra", "only for solid specimens (specimen.kind 'solid')")
+        tet = A.get("tetrahedra", (None, 4), "int")
+        if len(tet) == 0:
+            A.fail("tetrahedra", "no tetrahedra")
+        if tet.min() < 0 or tet.max() >= V:
+            bad = int(tet.min()) if tet.min() < 0 else int(tet.max())
+            A.fail("tetrahedra", f"vertex index {bad} out of range [0, {V}) (V={V} from rest_xyz)")
+        s = np.sort(tet, axis=1)
+        dup = np.flatnonzero((s[:, 1:] == s[:, :-1]).any(axis=1))
+        if dup.size:
+            A.fail("tetrahedra", f"tetrahedron {int(dup[0])} repeats a vertex: {tet[dup[0]].tolist()}")
+
+    for p in doc.get("probes", []):
+        _check_probe(A, p)
 
     for c in doc["clips"]:
         key = f"clip/{c['name']}/vertices"
@@ -321,6 +364,31 @@ def _check_arrays(doc, arrays, label) -> dict:
     return A.out
 
 
+def _check_probe(A: _Arrays, p: dict) -> None:
+    """Arrays probe/<name>/...: tip, unit axis and calibrated force per frame, and the optional
+    raw reading with its calibration table (increasing in both columns) and shaft markers."""
+    key = f"probe/{p['name']}"
+    A.get(f"{key}/tip", ("T", 3))
+    bad = _first_non_unit(A.get(f"{key}/axis", ("T", 3)))
+    if bad:
+        A.fail(f"{key}/axis", f"frame {bad[0]}: {_not_unit(bad[1])}")
+    A.get(f"{key}/force_N", ("T",))
+    has = set(p["arrays"])
+    if "reading" in has:
+        A.get(f"{key}/reading", ("T",))
+        cal = A.get(f"{key}/calibration", (None, 2))
+        if len(cal) < 2:
+            A.fail(f"{key}/calibration", f"{len(cal)} rows, expected at least 2 (reading, force N)")
+        for col, what in ((0, "reading"), (1, "force")):
+            step = np.flatnonzero(np.diff(cal[:, col]) <= 0)
+            if step.size:
+                i = int(step[0]) + 1
+                A.fail(f"{key}/calibration", f"column {col} ({what}) not strictly increasing at row {i} "
+                                            f"({cal[i, col]:g} after {cal[i - 1, col]:g})")
+    if "shaft_markers" in has:
+        A.get(f"{key}/shaft_markers", ("T", 2, 3))
+
+
 def check_bundle(doc, arrays, folder) -> dict:
     """Validate a bundle given as (bundle.json document, arrays); return float64/int64 arrays."""
     folder = Path(folder)
@@ -339,19 +407,25 @@ def bundle_to_doc(bundle: Bundle, folder="<bundle>") -> tuple[dict, dict]:
     if (bundle.tracked is None) == (bundle.markers is None):
         raise BundleError(Path(folder) / BUNDLE_JSON, "geometry",
                           "a bundle holds exactly one of tracked or markers geometry")
+    solid = bundle.specimen.get("kind") == "solid"
     doc = {
         "format": "ddsim.bundle", "version": 1, "units": dict(bundle.units),
         "specimen": dict(bundle.specimen), "experiment": dict(bundle.experiment),
         "gravity": bundle.gravity, "noise": dict(bundle.noise),
         "clips": [{"name": c.name, "shape": c.shape, "mass_kg": c.mass_kg} for c in bundle.clips],
         "cords": [{"name": c.name, "clip": c.clip} for c in bundle.cords],
-        "supports": [{k: v for k, v in (("type", s.type), ("point", s.point), ("normal", s.normal),
-                                         ("edge_point", s.edge_point), ("edge_normal", s.edge_normal))
-                      if v is not None} for s in bundle.supports],
+        "supports": [_support_doc(s, solid) for s in bundle.supports],
         "geometry": "tracked" if bundle.tracked is not None else "markers",
     }
-    arrays = {"rest_uv": bundle.rest_uv, "rest_xyz": bundle.rest_xyz,
-              "triangles": bundle.triangles, "time_s": bundle.time_s}
+    arrays = {"rest_xyz": bundle.rest_xyz, "triangles": bundle.triangles, "time_s": bundle.time_s}
+    if bundle.rest_uv is not None:
+        arrays["rest_uv"] = bundle.rest_uv
+    if bundle.tetrahedra is not None:
+        arrays["tetrahedra"] = bundle.tetrahedra
+    if bundle.probes:
+        doc["probes"] = [_probe_doc(p) for p in bundle.probes]
+    for p in bundle.probes:
+        arrays.update({f"probe/{p.name}/{k}": v for k, v in _probe_arrays(p).items()})
     if bundle.tracked is not None:
         arrays["tracked_positions"] = bundle.tracked.positions
         arrays["tracked_confidence"] = bundle.tracked.confidence
@@ -363,7 +437,11 @@ def bundle_to_doc(bundle: Bundle, folder="<bundle>") -> tuple[dict, dict]:
             doc["markers"]["plane_origin"] = m.plane_origin
         if m.plane_axes is not None:
             doc["markers"]["plane_axes"] = m.plane_axes
-        arrays["markers_rest_uv"], arrays["markers_observed"] = m.rest_uv, observed
+        arrays["markers_observed"] = observed
+        if m.rest_uv is not None:
+            arrays["markers_rest_uv"] = m.rest_uv
+        if m.rest_xyz is not None:
+            arrays["markers_rest_xyz"] = m.rest_xyz
     for c in bundle.clips:
         arrays[f"clip/{c.name}/vertices"], arrays[f"clip/{c.name}/poses"] = c.vertices, c.poses
     for c in bundle.cords:
@@ -375,6 +453,30 @@ def bundle_to_doc(bundle: Bundle, folder="<bundle>") -> tuple[dict, dict]:
     return to_jsonable(doc), arrays
 
 
+def _support_doc(s: Support, solid: bool) -> dict:
+    """A support's JSON; `mode` is written for solids and whenever it is not the default."""
+    out = {k: v for k, v in (("type", s.type), ("point", s.point), ("normal", s.normal),
+                             ("edge_point", s.edge_point), ("edge_normal", s.edge_normal)) if v is not None}
+    if solid or s.mode != "contact":
+        out["mode"] = s.mode
+    return out
+
+
+def _probe_arrays(p: Probe) -> dict:
+    out = {"tip": p.tip, "axis": p.axis, "force_N": p.force_N}
+    for k in PROBE_OPTIONAL:
+        if getattr(p, k) is not None:
+            out[k] = getattr(p, k)
+    return out
+
+
+def _probe_doc(p: Probe) -> dict:
+    doc = {"name": p.name, "radius_m": float(p.radius_m),
+           "arrays": [k for k in PROBE_OPTIONAL if getattr(p, k) is not None]}
+    doc.update(p.info)
+    return doc
+
+
 def bundle_from_doc(doc: dict, arrays: dict) -> Bundle:
     """The in-memory Bundle of a checked (document, arrays) pair."""
     tracked = markers = None
@@ -382,19 +484,25 @@ def bundle_from_doc(doc: dict, arrays: dict) -> Bundle:
         tracked = Tracked(arrays["tracked_positions"], arrays["tracked_confidence"])
     else:
         m = doc["markers"]
-        markers = Markers(arrays["markers_rest_uv"], arrays["markers_observed"], list(m["names"]),
-                          _vec(m.get("plane_origin")), _vec(m.get("plane_axes")))
+        markers = Markers(arrays.get("markers_rest_uv"), arrays["markers_observed"], list(m["names"]),
+                          _vec(m.get("plane_origin")), _vec(m.get("plane_axes")), arrays.get("markers_rest_xyz"))
+    probes = []
+    for p in doc.get("probes", []):
+        key = f"probe/{p['name']}/"
+        info = {k: v for k, v in p.items() if k not in ("name", "radius_m", "arrays")}
+        probes.append(Probe(p["name"], float(p["radius_m"]), arrays[key + "tip"], arrays[key + "axis"],
+                            arrays[key + "force_N"], *(arrays.get(key + k) for k in PROBE_OPTIONAL), info=info))
     return Bundle(
         specimen=dict(doc["specimen"]), experiment=dict(doc["experiment"]),
-        rest_uv=arrays["rest_uv"], rest_xyz=arrays["rest_xyz"], triangles=arrays["triangles"],
+        rest_uv=arrays.get("rest_uv"), rest_xyz=arrays["rest_xyz"], triangles=arrays["triangles"],
         time_s=arrays["time_s"], gravity=_vec(doc["gravity"]), noise=dict(doc["noise"]),
         clips=[Clip(c["name"], arrays[f"clip/{c['name']}/vertices"], arrays[f"clip/{c['name']}/poses"],
                     c["shape"], c["mass_kg"]) for c in doc["clips"]],
         cords=[Cord(c["name"], c["clip"], arrays[f"cord/{c['name']}/tension_N"],
                     arrays[f"cord/{c['name']}/direction"]) for c in doc["cords"]],
-        supports=[Support(s["type"], _vec(s["point"]), _vec(s["normal"]),
-                          _vec(s.get("edge_point")), _vec(s.get("edge_normal"))) for s in doc["supports"]],
-        tracked=tracked, markers=markers,
+        supports=[Support(s["type"], _vec(s["point"]), _vec(s["normal"]), _vec(s.get("edge_point")),
+                          _vec(s.get("edge_normal")), s.get("mode", "contact")) for s in doc["supports"]],
+        tracked=tracked, markers=markers, probes=probes, tetrahedra=arrays.get("tetrahedra"),
         frame_labels=list(doc["frame_labels"]) if "frame_labels" in doc else None,
         units=dict(doc["units"]), meta=dict(doc.get("meta", {})),
     )
@@ -437,6 +545,7 @@ def describe_bundle(bundle: Bundle) -> str:
     """One line for people: 'experiment stretch_warp, 40 frames, 625 vertices, tracked'."""
     geometry = "tracked"
     if bundle.markers is not None:
-        geometry = f"{len(bundle.markers.rest_uv)} markers ({bundle.markers.observed.shape[-1]}D)"
+        geometry = f"{bundle.markers.observed.shape[1]} markers ({bundle.markers.observed.shape[-1]}D)"
+    probes = f", {len(bundle.probes)} probe{'s' * (len(bundle.probes) != 1)}" if bundle.probes else ""
     return (f"experiment {bundle.experiment['name']}, {bundle.n_frames} frames, "
-            f"{len(bundle.rest_uv)} vertices, {geometry}")
+            f"{len(bundle.rest_xyz)} vertices, {geometry}{probes}")

@@ -31,7 +31,14 @@ def check_fit(doc, label) -> None:
     check_document(doc, "ddsim.fit", "fit.schema.json", label)
     for name, curve in doc["parameters"].items():
         knots, values = curve["knots"], curve["values"]
-        if len(knots) != len(values):
+        grid = curve.get("grid")
+        if grid is not None:           # a table (wang): node 0, then every angle at each further strain node
+            n = 1 + (len(grid["strain"]) - 1) * len(grid["angle_deg"])
+            if len(values) != n:
+                raise FormatError(label, f"parameters.{name}.values", f"{len(values)} values for a table grid of {n} entries")
+            if list(knots) != list(grid["strain"]):
+                raise FormatError(label, f"parameters.{name}.knots", "differ from grid.strain")
+        elif len(knots) != len(values):
             raise FormatError(label, f"parameters.{name}.values",
                               f"{len(values)} values for {len(knots)} knots")
         if any(b <= a for a, b in zip(knots, knots[1:])):
@@ -41,6 +48,50 @@ def check_fit(doc, label) -> None:
             raise FormatError(label, f"reference.{name}.ci90", f"lower bound above upper bound: {ref['ci90']}")
     for name, errors in doc["errors"].items():
         _check_errors(errors, f"errors.{name}", label)
+    _check_field(doc, label)
+
+
+FIELD_ARRAYS = {"log_E": "field_log_E", "logit_2nu": "field_logit_2nu", "strain": "field_strain"}
+
+
+def _check_field(doc, label) -> None:
+    """A solid data-driven field: inline arrays on every example, or `field.arrays` naming the npz."""
+    fld = doc.get("field")
+    if fld is None or "arrays" in fld:
+        return
+    for i, ex in enumerate(fld["examples"]):
+        for key in FIELD_ARRAYS:
+            if key not in ex:
+                raise FormatError(label, f"field.examples[{i}].{key}",
+                                  "missing (give it inline, or name the npz holding the field in field.arrays)")
+
+
+def read_fit_field(path, doc: dict) -> dict:
+    """The per-element samples of a solid data-driven fit: {"log_E" (M, n), "logit_2nu" (M, n),
+    "strain" (M, n, 6)}, inline in the fit json or in the npz `field.arrays` names (a file name
+    relative to the json's folder, normally the posterior npz, arrays field_log_E, field_logit_2nu,
+    field_strain)."""
+    import os
+    fld = doc["field"]
+    M, n = len(fld["examples"]), int(fld["elements"])
+    if "arrays" in fld:
+        src = os.path.join(os.path.dirname(os.path.abspath(str(path))), fld["arrays"])
+        arrays = load_npz(src)
+        out = {}
+        for key, name in FIELD_ARRAYS.items():
+            if name not in arrays:
+                raise FormatError(src, name, f"missing array (field.arrays of {path})")
+            out[key] = np.asarray(arrays[name], np.float64)
+    else:
+        out = {key: np.asarray([ex[key] for ex in fld["examples"]], np.float64) for key in FIELD_ARRAYS}
+        src = path
+    for key, shape in (("log_E", (M, n)), ("logit_2nu", (M, n)), ("strain", (M, n, 6))):
+        if out[key].shape != shape:
+            raise FormatError(src, FIELD_ARRAYS[key] if src != path else f"field.examples[].{key}",
+                              f"shape {out[key].shape}, expected {shape} (field.examples, field.elements)")
+        if not np.isfinite(out[key]).all():
+            raise FormatError(src, FIELD_ARRAYS[key], "values must be finite")
+    return out
 
 
 def write_fit(path, doc: dict) -> None:

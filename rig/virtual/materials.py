@@ -235,6 +235,189 @@ class WangMaterial:
         return wang_bend_ke(self.bending, alpha, kappa)
 
 
+# --- the Wang table read as a conservative energy (the fitter's `wang` family) -----------
+
+E_SAT = ((7.0 / 6.0) ** 2 - 1.0) / 2.0     # row 1..5 strain (w = 7/6) as a Green strain
+CONE_D, RAMP_D, ISO_D, ISO_K2 = 2e-4, 1e-3, 1e-3, 0.5
+_GL_T, _GL_W = np.polynomial.legendre.leggauss(3)
+
+
+def _smooth_abs(rho, d):
+    """|r| from r^2, C2 quartic in r^2 inside |r| < d: value and d/d(r^2)."""
+    z = rho / (d * d)
+    r = np.sqrt(np.maximum(rho, d * d))
+    return (np.where(z < 1, d * (0.375 + 0.75 * z - 0.125 * z * z), r),
+            np.where(z < 1, (0.75 - 0.25 * z) / d, 0.5 / r))
+
+
+def _up(y, d):
+    """max(y, 0) rounded inside (0, 2d) (quintic): value and slope."""
+    t = np.clip(y / (2 * d), 0.0, 1.0)
+    inner = (y > 0) & (y < 2 * d)
+    return (np.where(y >= 2 * d, y, np.where(inner, 2 * d * t ** 3 * (6 - 8 * t + 3 * t * t), 0.0)),
+            np.where(y >= 2 * d, 1.0, np.where(inner, t * t * (18 - 32 * t + 15 * t * t), 0.0)))
+
+
+def _radial(m, knot):
+    """R_k(m) = int_0^1 t h_k(t m) dt for the two hats of nodes (0, knot) and dR_k/dm, by Gauss
+    quadrature split where t m crosses the knot (exact: the integrands are polynomial per piece)."""
+    ts = np.minimum(1.0, knot / np.maximum(m, 1e-300))
+    R, dR = np.zeros((len(m), 2)), np.zeros((len(m), 2))
+    for a, b in ((np.zeros_like(m), ts), (ts, np.ones_like(m))):
+        half = 0.5 * (b - a)
+        for x, w in zip(_GL_T, _GL_W):
+            t = a + half * (x + 1)
+            s = t * m
+            below = s < knot
+            h1 = np.where(below, s / knot, 1.0)
+            dh1 = np.where(below, 1.0 / knot, 0.0)
+            R[:, 0] += half * w * t * (1 - h1)
+            R[:, 1] += half * w * t * h1
+            dR[:, 0] -= half * w * t * t * dh1
+            dR[:, 1] += half * w * t * t * dh1
+    return R, dR
+
+
+class WangEnergyMaterial:
+    """The Wang et al. 2011 table as the conservative energy of the fitter's `wang` model
+    (docs/cloth.md): psi(e) = 2 sum_k R_k(m) q(e; t_k), the radial integral of the secant stress, with
+    R_k(m) = int_0^1 t h_k(t m) dt over the strain nodes (0, w = 7/6), m the (rounded) maximum
+    principal Green strain, t_0 = row 0 and t_1 the periodic spline of rows 1..5 at the principal
+    angle, faded into its angular mean towards isotropic strain; q = t_uu G_uu^2 + 2 t_uv G_uu G_vv +
+    t_vv G_vv^2 + t_s gamma^2 / 2 (ARCSim's force shear term, in energy and force alike).
+
+    The world's own implementation (quadrature for R_k, the stress by the chain rule, the tangent by
+    central differences of the stress), independent of ddsim.cloth.wang. Entries are clamped at
+    >= 0 (as ARCSim clamps its lookups); `angle_scale` scales the rows' deviation from their angular
+    mean (1: the table). A table whose angle dependence makes the membrane energy non-convex over the
+    states a test reaches has no stable equilibria there (docs/cloth.md): the constructor checks
+    the smallest eigenvalue of the tangent over tension states and refuses such a table."""
+
+    kind = "wang2011-energy"
+    conservative = True
+
+    def __init__(self, table: dict, name: str = "table", angle_scale: float = 1.0, check_strain: float = 0.1):
+        self.name = name
+        self.density = float(table["density"])
+        st = np.maximum(np.asarray(table["stretching"], dtype=float), 0.0)
+        self.bending = np.asarray(table["bending"], dtype=float)
+        if st.shape != (6, 4) or self.bending.shape != (3, 5):
+            raise ValueError(f"{name}: expected stretching 6x4 and bending 3x5, found {st.shape} and {self.bending.shape}")
+        mean = st[1:].mean(0)
+        st[1:] = mean + float(angle_scale) * (st[1:] - mean)
+        self.stretching = st
+        self.spline = angle_spline(st)
+        self.dspline = self.spline.derivative()
+        self.mean_row = self.spline.integrate(-np.pi / 2, np.pi / 2) / np.pi
+        if check_strain:
+            lo = self.margin(check_strain)
+            if lo < 0:
+                raise ValueError(f"world.truth: table {name!r} read as an energy is not stable up to Green strain "
+                                 f"{check_strain:g} (tangent eigenvalue {lo:.3g} N/m); lower world.truth.angle_scale")
+
+    def _parts(self, e):
+        """m, grad m; the angle row t_1 (n, 4) and its gradient (n, 4, 3)."""
+        guu, gvv, gam = e[:, 0], e[:, 1], e[:, 2]
+        d, g = 0.5 * (guu - gvv), 0.5 * gam
+        rho = d * d + g * g
+        drho = np.column_stack([d, -d, g])                       # d rho / de
+        R, dR = _smooth_abs(rho, CONE_D)
+        m0 = 0.5 * (guu + gvv) + R
+        m, dm = _up(m0, RAMP_D)
+        gm = dm[:, None] * (np.array([0.5, 0.5, 0.0]) + dR[:, None] * drho)
+        tmean = 0.5 * (guu + gvv)
+        den = ISO_K2 * (tmean * tmean + rho) + ISO_D ** 2
+        z = rho / den
+        gz = (drho * den[:, None] - rho[:, None] * ISO_K2 * (np.outer(tmean, [1.0, 1.0, 0.0]) + drho)) / (den ** 2)[:, None]
+        zc = np.clip(z, 0.0, 1.0)
+        mu = zc ** 3 * (10 - 15 * zc + 6 * zc * zc)
+        gmu = np.where(z < 1, 30 * zc * zc * (1 - zc) ** 2, 0.0)[:, None] * gz
+        theta = 0.5 * np.arctan2(g, d)
+        live = rho > 1e-6 * ISO_D ** 2
+        safe = np.where(live, rho, 1.0)
+        gth = np.where(live[:, None], np.column_stack([-g * 0.5, g * 0.5, 0.5 * d]) / (2 * safe)[:, None], 0.0)
+        row = self.spline(theta)
+        t1 = self.mean_row + mu[:, None] * (row - self.mean_row)
+        gt1 = (row - self.mean_row)[:, :, None] * gmu[:, None, :] + (mu[:, None] * self.dspline(theta))[:, :, None] * gth[:, None, :]
+        return m, gm, t1, gt1
+
+    @staticmethod
+    def _q(t, e):
+        """q(e; t) and its gradient in e for rows t (n, 4)."""
+        u, v, s = e[:, 0], e[:, 1], e[:, 2]
+        q = t[:, 0] * u * u + 2 * t[:, 1] * u * v + t[:, 2] * v * v + 0.5 * t[:, 3] * s * s
+        dq = np.column_stack([2 * t[:, 0] * u + 2 * t[:, 1] * v, 2 * t[:, 1] * u + 2 * t[:, 2] * v, t[:, 3] * s])
+        return q, dq
+
+    def energy_stress(self, e):
+        m, gm, t1, gt1 = self._parts(e)
+        Rk, dRk = _radial(m, E_SAT)
+        t0 = np.broadcast_to(self.stretching[0], t1.shape)
+        q0, dq0 = self._q(t0, e)
+        q1, dq1 = self._q(t1, e)
+        u, v, s = e[:, 0], e[:, 1], e[:, 2]
+        basis = np.column_stack([u * u, 2 * u * v, v * v, 0.5 * s * s])     # dq/dt
+        psi = 2 * (Rk[:, 0] * q0 + Rk[:, 1] * q1)
+        S = 2 * ((dRk[:, 0] * q0 + dRk[:, 1] * q1)[:, None] * gm + Rk[:, :1] * dq0 + Rk[:, 1:] * dq1
+                 + Rk[:, 1:] * np.einsum("nc,nci->ni", basis, gt1))
+        return psi, S
+
+    def membrane(self, e, frozen=None):
+        """psi, S = dpsi/de and D = dS/de (central differences of the analytic stress, symmetrized)."""
+        h = FD_STEP
+        n = len(e)
+        psi, S = self.energy_stress(e)
+        pts = np.concatenate([e + sg * h * _EYE[j] for j in range(3) for sg in (1.0, -1.0)])
+        Sp = self.energy_stress(pts)[1].reshape(6, n, 3)
+        D = np.stack([(Sp[2 * j] - Sp[2 * j + 1]) / (2 * h) for j in range(3)], axis=-1)
+        return psi, S, 0.5 * (D + D.transpose(0, 2, 1))
+
+    def margin(self, strain_max: float) -> float:
+        """Smallest tangent eigenvalue (N/m) over states of principal strains (m, r m), r in [-0.5, 0.5],
+        m up to strain_max, at principal angles 0..90 deg."""
+        e = []
+        for m in np.linspace(0.1, 1.0, 6) * strain_max:
+            for r in (-0.5, -0.25, 0.0, 0.25, 0.5):
+                for a in np.radians(np.arange(0.0, 90.1, 7.5)):
+                    c, s = np.cos(a), np.sin(a)
+                    G = np.array([[c, -s], [s, c]]) @ np.diag([m, r * m]) @ np.array([[c, s], [-s, c]])
+                    e.append([G[0, 0], G[1, 1], 2 * G[0, 1]])
+        D = self.membrane(np.array(e))[2]
+        return float(np.linalg.eigvalsh(D)[:, 0].min())
+
+    def hinge(self, alpha, kappa):
+        return bend_curves(self.bending, alpha).derivs(kappa)
+
+    def bend_ke(self, alpha, kappa):
+        return wang_bend_ke(self.bending, alpha, kappa)
+
+
+def _table_path(truth: str) -> Path:
+    if truth in SHIPPED:
+        return TABLE_DIR / f"{truth}.json"
+    path = Path(truth)
+    if not path.is_file():
+        raise ValueError(f"world.truth: {truth!r} is neither a shipped table "
+                         f"({', '.join(SHIPPED)}) nor an existing file")
+    return path
+
+
+def table_truth(spec: dict):
+    """{table: name-or-path, form: energy | secant, angle_scale, check_strain} -> the material."""
+    known = {"table", "form", "angle_scale", "check_strain"}
+    extra = sorted(set(spec) - known)
+    if extra:
+        raise ValueError(f"world.truth: unknown field {extra[0]!r} (known: {', '.join(sorted(known))})")
+    form = spec.get("form", "secant")
+    path = _table_path(str(spec["table"]))
+    table = json.loads(path.read_text(encoding="utf-8"))
+    if form == "secant":
+        return WangMaterial(table, name=path.stem)
+    if form != "energy":
+        raise ValueError(f"world.truth.form: {form!r}, expected 'energy' or 'secant'")
+    return WangEnergyMaterial(table, path.stem, float(spec.get("angle_scale", 1.0)), float(spec.get("check_strain", 0.1)))
+
+
 # --- synthetic St.VK with nonlinear curves --------------------------------------------
 
 STVK_DEFAULTS = {
@@ -244,8 +427,14 @@ STVK_DEFAULTS = {
     "stvk_linear": {"warp": {"knots": [0.0], "values": [300.0]},
                     "weft": {"knots": [0.0], "values": [180.0]},
                     "shear": {"knots": [0.0], "values": [20.0]}},
+    # the base truth of the discrepancy tests: isotropic (rotation invariant, no Poisson
+    # coupling: psi = mu |G|^2, so shear = warp / 2), linear, equal bending
+    "stvk_isotropic": {"warp": {"knots": [0.0], "values": [150.0]},
+                       "weft": {"knots": [0.0], "values": [150.0]},
+                       "shear": {"knots": [0.0], "values": [75.0]}},
 }
 BEND_DEFAULTS = {"bend_warp": 8e-6, "bend_weft": 4e-6}
+BEND_DEFAULTS_OF = {"stvk_isotropic": {"bend_warp": 6e-6, "bend_weft": 6e-6}}
 
 
 def bend_ke_from_B(B_warp: float, B_weft: float) -> tuple[float, float]:
@@ -308,17 +497,21 @@ def synthetic(spec: dict) -> StvkMaterial:
     if extra:
         raise ValueError(f"world.truth: unknown field {extra[0]!r} (known: {', '.join(sorted(known))})")
     curves = {c: _curve_spec(c, spec.get(c, STVK_DEFAULTS[kind][c])) for c in ("warp", "weft", "shear")}
-    bend = {k: float(spec.get(k, BEND_DEFAULTS[k])) for k in BEND_DEFAULTS}
+    bend = {k: float(spec.get(k, BEND_DEFAULTS_OF.get(kind, BEND_DEFAULTS)[k])) for k in BEND_DEFAULTS}
     return StvkMaterial(kind, curves, bend["bend_warp"], bend["bend_weft"],
                         spec.get("density", SYNTHETIC_DENSITY))
 
 
 def load_truth(truth):
     """The world's material from `world.truth`: a shipped table name, a path to a table .json
-    (relative to the current directory), or {"synthetic": "stvk_nonlinear" | "stvk_linear", ...}."""
+    (relative to the current directory), or {"synthetic": "stvk_nonlinear" | "stvk_linear" |
+    "stvk_isotropic", ...}."""
     if isinstance(truth, dict):
+        if "table" in truth:             # {table: name-or-path, form: energy | secant, angle_scale}
+            return table_truth(truth)
         if "synthetic" not in truth:
-            raise ValueError("world.truth: a dict must name a synthetic material ({'synthetic': 'stvk_nonlinear'})")
+            raise ValueError("world.truth: a dict must name a synthetic material ({'synthetic': 'stvk_nonlinear'}) "
+                             "or a table ({'table': 'gray-interlock', 'form': 'energy'})")
         return synthetic(truth)
     if not isinstance(truth, str):
         raise ValueError(f"world.truth: expected a table name, a path or a dict, found {type(truth).__name__}")

@@ -10,9 +10,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .world import SIZE, ClipBody, CordSpec, Load, Scene, WorldMesh
+from .world import SIZE, ClipBody, CordSpec, FrameSpec, Load, Scene, WorldMesh
 
 FRAME_DT = 2.0                   # s per frame
+STEP_RISE_S = 0.2                # s, a step of the step-and-hold protocol reaches its level in this time
 BAR_DEPTH = 0.006                # m, a bar clip grips a strip this deep along a whole edge
 ROUND_RADIUS = 0.005             # m, a round clip grips a disc of this radius...
 ROUND_INSET = 0.004              # ...centred this far in from the corner along both axes
@@ -20,6 +21,9 @@ ROUND_MIN_VERTICES = 3           # a coarse world mesh may have no vertex in the
 BAR_MASS, ROUND_MASS = 0.010, 0.003
 OVERHANGS_MM = (10, 20, 35, 50, 65, 80)
 PULL_PULLEY = np.array([0.0, 0.0, -0.6])
+FRAME_BARS = ("upper_right", "lower_right", "lower_left", "upper_left")   # bar i: pin i -> pin i+1
+FRAME_CORNERS = np.array([[0.0, 0.0], [SIZE, 0.0], [SIZE, SIZE], [0.0, SIZE]])   # pins (u, v)
+FRAME_PULLEY_DROP = 0.5          # m, the shear cord runs from pin 2 straight down to its pulley
 
 
 @dataclass
@@ -29,6 +33,9 @@ class Protocol:
     labels: list[str]
     time_s: np.ndarray
     supports: list[dict]         # bundle Support fields
+    path: list[Load] | None = None   # the load history the world follows (the frames and the knots
+                                     # between them, Load.time in s); None: the frame loads
+    path_frames: np.ndarray | None = None   # index in `path` of each frame
 
 
 # --- placements and clip regions -------------------------------------------------------
@@ -43,6 +50,22 @@ def flat(uv: np.ndarray, direction: str) -> np.ndarray:
     """Flat on the table (x <= 0) with the `direction` axis along x, leading edge at x = 0."""
     a, b = (uv[:, 0], uv[:, 1]) if direction == "warp" else (uv[:, 1], uv[:, 0])
     return np.column_stack([a - SIZE, b - SIZE / 2, np.zeros(len(uv))])
+
+
+def diamond(uv: np.ndarray) -> np.ndarray:
+    """The picture frame's placement: in the x-z plane with the u+v diagonal vertical, corner
+    (0, 0) (the held pin) at the origin on top, corner (SIZE, SIZE) (the pulled pin) below it."""
+    return np.column_stack([(uv[:, 0] - uv[:, 1]) / np.sqrt(2), np.zeros(len(uv)),
+                            -(uv[:, 0] + uv[:, 1]) / np.sqrt(2)])
+
+
+def edge_vertices(uv: np.ndarray, a, b) -> np.ndarray:
+    """Vertices on the boundary segment from corner a (included) to corner b (excluded)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    d = b - a
+    t = (uv - a) @ d / (d @ d)
+    off = np.abs((uv - a) @ np.array([-d[1], d[0]])) / np.linalg.norm(d)
+    return np.flatnonzero((off <= 1e-12) & (t >= -1e-12) & (t < 1.0 - 1e-9))
 
 
 def bar_vertices(uv: np.ndarray, axis: int, far: bool) -> np.ndarray:
@@ -82,6 +105,41 @@ def triangle(cycles: int, frames_per_ramp: int, peak: float):
     return values, labels
 
 
+def timed_triangle(P):
+    """triangle() with the rate protocol: cycle c's frames FRAME_DT / rate_factors[c] apart (so
+    its load rate is max_force_N r_c / (frames_per_ramp FRAME_DT) N/s) and `hold_frames` frames
+    held at the first peak ("hold"): values, labels and frame times (s)."""
+    values, labels = triangle(P["cycles"], P["frames_per_ramp"], P["max_force_N"])
+    rates, hold, r = P["rate_factors"], P["hold_frames"], P["frames_per_ramp"]
+    if rates is None and hold == 0:
+        return values, labels, FRAME_DT * np.arange(len(values))
+    rates = rates or [1.0] * P["cycles"]
+    dt = np.array([FRAME_DT / rates[(f - 1) // (2 * r)] for f in range(1, len(values))])
+    if hold:
+        values = np.concatenate([values[:r + 1], np.full(hold, values[r]), values[r + 1:]])
+        labels = labels[:r + 1] + ["hold"] * hold + labels[r + 1:]
+        dt = np.concatenate([dt[:r], np.full(hold, FRAME_DT), dt[r:]])
+    return values, labels, np.concatenate([[0.0], np.cumsum(dt)])
+
+
+def step_and_hold(loads, labels, times, per_level: int):
+    """The step-and-hold protocol: each level after frame 0 reached in STEP_RISE_S and held
+    for `per_level` frames (the interval of its original frame apart); the path gets a knot at
+    the end of each rise. (frame loads, labels, frame times, path, path index of the frames)."""
+    f_loads, f_labels, f_times, path, index = [loads[0]], [labels[0]], [times[0]], [loads[0]], [0]
+    t = times[0]
+    for k in range(1, len(loads)):
+        dt = times[k] - times[k - 1]
+        path.append(Load(loads[k].tension, loads[k].dirichlet, loads[k].gravity, t + min(STEP_RISE_S, dt / 2)))
+        for _ in range(per_level):
+            t += dt
+            load = Load(loads[k].tension, loads[k].dirichlet, loads[k].gravity, t)
+            f_loads.append(load), f_labels.append(labels[k]), f_times.append(t)
+            index.append(len(path))
+            path.append(load)
+    return f_loads, f_labels, np.array(f_times), path, np.array(index)
+
+
 def _loads(tensions: np.ndarray, n_clips: int, dirichlet=None) -> list[Load]:
     """One Load per frame from (T, n_cords) tensions and optional (T, n_clips, 3) translations."""
     T = len(tensions)
@@ -96,19 +154,25 @@ def stretch(mesh, material, direction, P):
     axis = 0 if direction == "warp" else 1
     clips = [bar("top", uv, axis, False, True), bar("bottom", uv, axis, True, False)]
     cords = [CordSpec("pull", 1, PULL_PULLEY)]
-    T, labels = triangle(P["cycles"], P["frames_per_ramp"], P["max_force_N"])
+    T, labels, times = timed_triangle(P)
     scene = Scene(mesh, material, hanging(uv, direction), clips, cords)
-    return scene, _loads(T[:, None], 2), labels, []
+    return scene, _loads(T[:, None], 2), labels, [], times
 
 
 def shear(mesh, material, direction, P):
+    """The approximate picture frame (notes sec. 3.5): four bar clips hold the sample's edges and
+    are hinged at its corners (their clamp lines meet at the pins), so the frame is a mechanism
+    with one degree of freedom, the shear angle. The sample hangs in the vertical x-z plane from
+    the held corner (0, 0); a cord pulls the opposite corner straight down (load and unload) and
+    gravity (bars and cloth) acts along the same diagonal, so every load lies in the sample's plane."""
     uv = mesh.uv
-    clips = [bar("top", uv, 0, False, True), bar("bottom", uv, 0, True, False)]
-    cords = [CordSpec("pretension", 1, PULL_PULLEY), CordSpec("shear", 1, np.array([0.6, 0.0, -0.1]))]
+    clips = [ClipBody(FRAME_BARS[i], edge_vertices(uv, FRAME_CORNERS[i], FRAME_CORNERS[(i + 1) % 4]),
+                      "bar", BAR_MASS, False) for i in range(4)]
+    pins = diamond(FRAME_CORNERS)
+    cords = [CordSpec("shear", 1, pins[2] + np.array([0.0, 0.0, -FRAME_PULLEY_DROP]))]
     Ts, labels = triangle(max(1, P["cycles"] - 1), P["frames_per_ramp"], 0.5 * P["max_force_N"])
-    Tp = np.full_like(Ts, 0.3 * P["max_force_N"])
-    scene = Scene(mesh, material, hanging(uv, "warp"), clips, cords)
-    return scene, _loads(np.column_stack([Tp, Ts]), 2), labels, []
+    scene = Scene(mesh, material, diamond(uv), clips, cords, frame=FrameSpec([0, 1, 2, 3], pins, 1))
+    return scene, _loads(Ts[:, None], 4), labels, []
 
 
 def bend(mesh, material, direction, P):
@@ -147,11 +211,13 @@ def corner_pull(mesh, material, variant, P):
 
 def build(experiment: dict, protocol: dict, mesh: WorldMesh, material) -> Protocol:
     """Scene, per-frame loads, labels, times and supports of `experiment` ({type, direction,
-    variant, ...}) under `protocol` ({max_force_N, cycles, frames_per_ramp})."""
+    variant, ...}) under `protocol` ({max_force_N, cycles, frames_per_ramp}, and the options
+    hold_frames, rate_factors (stretch: see timed_triangle), loading: ramp | step, step_frames)."""
     P = {"max_force_N": float(protocol.get("max_force_N", 1.5)), "cycles": int(protocol.get("cycles", 3)),
          "frames_per_ramp": int(protocol.get("frames_per_ramp", 6))}
     if P["cycles"] < 1 or P["frames_per_ramp"] < 1 or P["max_force_N"] <= 0:
         raise ValueError(f"world.protocol: cycles and frames_per_ramp must be >= 1 and max_force_N > 0, found {P}")
+    P.update(protocol_options(protocol, P["cycles"]))
     kind = experiment.get("type")
     direction = experiment.get("direction", "warp")
     if direction not in ("warp", "weft"):
@@ -166,5 +232,30 @@ def build(experiment: dict, protocol: dict, mesh: WorldMesh, material) -> Protoc
         parts = corner_pull(mesh, material, int(experiment.get("variant", 1)), P)
     else:
         raise ValueError(f"experiment.type: {kind!r} is not one of stretch, shear, bend, corner_pull")
-    scene, loads, labels, supports = parts
-    return Protocol(scene, loads, labels, FRAME_DT * np.arange(len(loads)), supports)
+    scene, loads, labels, supports = parts[:4]
+    times = parts[4] if len(parts) > 4 else FRAME_DT * np.arange(len(loads))
+    for load, t in zip(loads, times):
+        load.time = float(t)
+    if P["loading"] == "step":
+        loads, labels, times, path, index = step_and_hold(loads, labels, times, P["step_frames"])
+        return Protocol(scene, loads, labels, times, supports, path, index)
+    return Protocol(scene, loads, labels, times, supports)
+
+
+def protocol_options(protocol: dict, cycles: int) -> dict:
+    """The optional protocol keys, checked (errors name the key); their defaults are today's protocol."""
+    hold, rates = protocol.get("hold_frames", 0), protocol.get("rate_factors")
+    loading, per_level = protocol.get("loading", "ramp"), protocol.get("step_frames", 2)
+    if isinstance(hold, bool) or not isinstance(hold, int) or hold < 0:
+        raise ValueError(f"world.protocol.hold_frames: expected an integer >= 0, found {hold!r}")
+    if rates is not None:
+        if (not isinstance(rates, list) or len(rates) != cycles
+                or not all(isinstance(r, (int, float)) and not isinstance(r, bool) and r > 0 for r in rates)):
+            raise ValueError(f"world.protocol.rate_factors: expected {cycles} positive numbers (one per "
+                             f"cycle), found {rates!r}")
+        rates = [float(r) for r in rates]
+    if loading not in ("ramp", "step"):
+        raise ValueError(f"world.protocol.loading: {loading!r}, expected ramp or step")
+    if isinstance(per_level, bool) or not isinstance(per_level, int) or per_level < 1:
+        raise ValueError(f"world.protocol.step_frames: expected an integer >= 1, found {per_level!r}")
+    return {"hold_frames": hold, "rate_factors": rates, "loading": loading, "step_frames": per_level}

@@ -21,11 +21,25 @@ def tracked(positions: np.ndarray, occluded: np.ndarray, sigma: float, rng: np.r
     return pos, conf
 
 
-def clip_poses(translation: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
-    """Rigid (T, 4, 4) poses: identity rotation, translation + N(0, sigma) per coordinate."""
+def clip_poses(translation: np.ndarray, sigma: float, rng: np.random.Generator, rotation=None,
+               anchor=None, sigma_rad: float = 0.0) -> np.ndarray:
+    """Rigid (T, 4, 4) poses: identity rotation, translation + N(0, sigma) per coordinate. A
+    rotating clip (`rotation` (T, 3, 3), its rest `anchor` (3,)) is also turned about its current
+    anchor by N(0, sigma_rad) about each axis (drawn after the translations)."""
     T = len(translation)
     poses = np.broadcast_to(np.eye(4), (T, 4, 4)).copy()
     poses[:, :3, 3] = translation + sigma * rng.standard_normal((T, 3))
+    if rotation is None:
+        return poses
+    w = sigma_rad * rng.standard_normal((T, 3))
+    for f in range(T):
+        a = rotation[f] @ anchor + translation[f]           # where the anchor is in frame f
+        angle = np.linalg.norm(w[f])
+        K = np.array([[0.0, -w[f, 2], w[f, 1]], [w[f, 2], 0.0, -w[f, 0]], [-w[f, 1], w[f, 0], 0.0]])
+        dR = np.eye(3) if angle == 0 else (np.eye(3) + np.sin(angle) / angle * K
+                                           + (1 - np.cos(angle)) / angle ** 2 * (K @ K))
+        poses[f, :3, :3] = dR @ rotation[f]
+        poses[f, :3, 3] = a + dR @ (translation[f] - a) + (poses[f, :3, 3] - translation[f])
     return poses
 
 

@@ -8,7 +8,7 @@ discretization would prove nothing. Only generic math is shared (ddsim.geometry,
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -120,17 +120,18 @@ def strains(mesh: WorldMesh, x: np.ndarray) -> np.ndarray:
                             green_shear(x, mesh.tris, mesh.beta)[0]])
 
 
-def membrane_terms(mesh: WorldMesh, material, x: np.ndarray, frozen=None):
+def membrane_terms(mesh: WorldMesh, material, x: np.ndarray, frozen=None, history=None):
     """Continuum membrane energy A psi(G) per triangle (None for a secant material), its gradient
     A S . de/dx and tangent A (de/dx^T D de/dx + S . d2e/dx2), through e = (G_uu, G_vv, 2 G_uv);
     D = dS/de is non-symmetric for a secant material; `frozen`: the secant stiffness held fixed
-    (an energy again: one Picard step of the secant model)."""
+    (an energy again: one Picard step of the secant model); `history` (z, dt): a dissipative
+    material's internal variables and the time step, for its incremental potential."""
     parts = [green_diag(x, mesh.tris, mesh.beta, 0), green_diag(x, mesh.tris, mesh.beta, 1),
              green_shear(x, mesh.tris, mesh.beta)]
     e = np.column_stack([p[0] for p in parts])
     J = np.stack([p[1] for p in parts], axis=1)                   # (F, 3, 9)
     Hs = np.stack([p[2] for p in parts], axis=1)                  # (F, 3, 9, 9)
-    psi, dpsi, d2psi = material.membrane(e, frozen)
+    psi, dpsi, d2psi = material.membrane(e, frozen) if history is None else material.membrane(e, frozen, history)
     A = mesh.area
     energy = None if psi is None else float(A @ psi)
     grad = A[:, None] * np.einsum("fi,fik->fk", dpsi, J)
@@ -223,17 +224,23 @@ class Load:
     tension: np.ndarray
     dirichlet: np.ndarray       # (n_clips, 3), used for fixed clips only
     gravity: float = 1.0
+    time: float = 0.0           # s, when the rig applies it (rate effects integrate between loads)
 
     def lerp(self, other: "Load", t: float) -> "Load":
         return Load((1 - t) * self.tension + t * other.tension,
                     (1 - t) * self.dirichlet + t * other.dirichlet,
-                    (1 - t) * self.gravity + t * other.gravity)
+                    (1 - t) * self.gravity + t * other.gravity,
+                    (1 - t) * self.time + t * other.time)
 
 
 @dataclass
 class State:
     x: np.ndarray               # (V, 3) vertex positions
     t: np.ndarray               # (C, 3) clip translations
+    z: dict | None = None       # internal variables of a dissipative material (rig.virtual.effects)
+    time: float = 0.0           # s, the load time z was committed at
+    q: float = 0.0              # rad, the shear angle of a picture frame (FrameSpec)
+    R: np.ndarray | None = None  # (C, 3, 3) clip rotations (None: none rotates)
 
 
 @dataclass
@@ -244,13 +251,22 @@ class Scene:
     clips: list[ClipBody]
     cords: list[CordSpec]
     table: bool = False
+    frame: "FrameSpec | None" = None
+
+    def cord_points(self, i: int, states) -> np.ndarray:
+        """(T, 3) point each frame where cord i pulls: its clip's anchor, or a frame's pin 2."""
+        cord = self.cords[i]
+        if self.frame is not None and cord.clip == self.frame.loaded:
+            return np.stack([self.frame.pins_at(s.q)[0][2] for s in states])
+        return self.clip_anchor(cord.clip) + np.stack([s.t for s in states])[:, cord.clip]
 
     def clip_anchor(self, c: int) -> np.ndarray:
         """Rest position of the point the cords of clip c pull on: the centroid of its vertices."""
         return self.X[self.clips[c].vertices].mean(axis=0)
 
     def rest_state(self) -> State:
-        return State(self.X.copy(), np.zeros((len(self.clips), 3)))
+        z = self.material.internal_init(len(self.mesh.tris)) if getattr(self.material, "internal", False) else None
+        return State(self.X.copy(), np.zeros((len(self.clips), 3)), z)
 
     def zero_load(self) -> Load:
         return Load(np.zeros(len(self.cords)), np.zeros((len(self.clips), 3)), 0.0)
@@ -345,7 +361,7 @@ class Solver:
             t[c] = load_to.dirichlet[c]
         for c, clip in enumerate(scene.clips):
             x[clip.vertices] = scene.X[clip.vertices] + t[c]
-        return State(x, t)
+        return replace(state, x=x, t=t)
 
     def force_scale(self, load: Load) -> float:
         free_mass = self.scene.mesh.mass[self.vertex_base >= 0].sum() + self.mass_clip[self.free_c].sum()
@@ -362,7 +378,8 @@ class Solver:
         disp = self.expand(d)
         x = ref.x + disp
         n = self.n
-        Em, gm, Hm = membrane_terms(mesh, scene.material, x, frozen)
+        history = None if ref.z is None else (ref.z, load.time - ref.time)
+        Em, gm, Hm = membrane_terms(mesh, scene.material, x, frozen, history)
         Eb, gb, Hb = bending_terms(mesh, scene.material, x)
         g = np.zeros(n)
         data = []
@@ -476,7 +493,26 @@ class Solver:
         t = ref.t.copy()
         for c in self.free_c:
             t[c] += self.clip_disp(d, c)
-        return State(ref.x + self.expand(d), t)
+        return replace(ref, x=ref.x + self.expand(d), t=t)
+
+    def commit(self, state: State, load: Load) -> State:
+        """An equilibrium accepted at `load`: a dissipative material's internal variables advance
+        over the step from state.time (the incremental potential's update)."""
+        if state.z is None:
+            return state
+        z = self.scene.material.internal_update(strains(self.scene.mesh, state.x), state.z, load.time - state.time)
+        return replace(state, z=z, time=load.time)
+
+    def max_increment(self, load_from: Load, load_to: Load) -> float:
+        """Largest fraction of a load step solved at once: 1, or 1 / the material's `substeps`,
+        or for a rate-dependent material the fraction that keeps each time substep below its
+        `max_dt` (s)."""
+        n = int(getattr(self.scene.material, "substeps", 1))
+        max_dt = getattr(self.scene.material, "max_dt", None)
+        dt = load_to.time - load_from.time
+        if max_dt and dt > 0:
+            n = max(n, int(np.ceil(dt / max_dt - 1e-9)))
+        return 1.0 / n
 
     def equilibrium(self, state: State, load_from: Load, load_to: Load, label: str) -> State | None:
         """Equilibrium under load_to from the warm start, or None if the solver does not converge
@@ -503,9 +539,12 @@ class Solver:
 
     def step(self, state: State, load_from: Load, load_to: Load, label: str) -> State:
         """Equilibrium under load_to, subdividing the load step while Newton fails (continuation)."""
-        lam, inc = 0.0, 1.0
+        max_inc = self.max_increment(load_from, load_to)
+        lam, inc = 0.0, max_inc
         while lam < 1.0:
             target = min(1.0, lam + inc)
+            if 1.0 - target < 1e-9:         # substeps of 1/n must end exactly on the load
+                target = 1.0
             new = self.equilibrium(state, load_from.lerp(load_to, lam), load_from.lerp(load_to, target),
                                    label)
             if new is None:
@@ -514,15 +553,159 @@ class Solver:
                     raise WorldError(f"{label}: no equilibrium found (load step subdivided below "
                                      f"{MIN_LOAD_STEP:g} at {lam:.4f} of the step)")
                 continue
-            state, lam = new, target
-            inc = min(2 * inc, 1.0)
+            state, lam = self.commit(new, load_from.lerp(load_to, target)), target
+            inc = min(2 * inc, max_inc)
         return state
+
+
+# --- the picture frame: four bars hinged at the corners, one degree of freedom -------------
+
+def _turn(n: np.ndarray, phi: float) -> np.ndarray:
+    K = np.array([[0.0, -n[2], n[1]], [n[2], 0.0, -n[0]], [-n[1], n[0], 0.0]])
+    return np.eye(3) + np.sin(phi) * K + (1.0 - np.cos(phi)) * (K @ K)
+
+
+@dataclass
+class FrameSpec:
+    """Bar clips `bars` (bar i from pin i to pin i+1 of the parallelogram `pins`) hinged at the
+    pins; pin 0 is held, the cords of clip `loaded` pull pin 2, which a guide keeps on its path.
+    The frame angle q closes the angle at pin 0: bars 0 and 2 turn by +q/2, bars 1 and 3 by -q/2
+    about the frame's normal. A bar's mass sits at the midpoint of its pins."""
+    bars: list
+    pins: np.ndarray
+    loaded: int
+
+    def __post_init__(self):
+        P = self.pins = np.asarray(self.pins, float)
+        m = np.cross(P[1] - P[0], P[3] - P[0])
+        self.normal = m / np.linalg.norm(m)
+        n = self.normal
+        self.K = np.array([[0.0, -n[2], n[1]], [n[2], 0.0, -n[0]], [-n[1], n[0], 0.0]])
+
+    def pins_at(self, q: float):
+        """Pin positions (4, 3) at q and their first and second derivatives."""
+        P, K = self.pins, self.K
+        a, b = _turn(self.normal, q / 2) @ (P[1] - P[0]), _turn(self.normal, -q / 2) @ (P[3] - P[0])
+        da, db, dda, ddb = K @ a / 2, -K @ b / 2, K @ K @ a / 4, K @ K @ b / 4
+        z = np.zeros(3)
+        return (np.stack([P[0], P[0] + a, P[0] + a + b, P[0] + b]), np.stack([z, da, da + db, db]),
+                np.stack([z, dda, dda + ddb, ddb]))
+
+    def bar(self, i: int, q: float, X: np.ndarray):
+        """Bar i's rotation, translation, and its points X (n, 3) with d/dq and d2/dq2."""
+        s = 1.0 if i % 2 == 0 else -1.0
+        A = (0, 1, 3, 0)[i]
+        p, dp, ddp = self.pins_at(q)
+        R = _turn(self.normal, s * q / 2)
+        r = (X - self.pins[A]) @ R.T
+        return (R, p[A] - R @ self.pins[A], p[A] + r, dp[A] + s * r @ self.K.T / 2,
+                ddp[A] + r @ (self.K @ self.K).T / 4)
+
+
+class FrameSolver(Solver):
+    """Reduced coordinates (free vertices, frame angle): the bars' vertices follow the angle
+    rigidly; the total energy adds the bars' weights and the cord's work at pin 2 to the cloth's
+    (computed by a Solver with every vertex free, then reduced with the frame's Jacobian)."""
+
+    def __init__(self, scene: Scene, label: str = ""):
+        self.scene, self.label, self.frame = scene, label, scene.frame
+        mesh = scene.mesh
+        owner = np.full(mesh.n, -1)
+        for c, clip in enumerate(scene.clips):
+            if np.any(owner[clip.vertices] >= 0):
+                raise WorldError(f"{label}: clip {clip.name!r} overlaps another clip")
+            owner[clip.vertices] = c
+        if sorted(self.frame.bars) != list(range(len(scene.clips))):
+            raise WorldError(f"{label}: every clip of a picture frame must be one of its bars")
+        self.full = Solver(Scene(mesh, scene.material, scene.X, [], [], scene.table), label)
+        self.free_v = np.flatnonzero(owner < 0)
+        self.free_dofs = (3 * self.free_v[:, None] + np.arange(3)).ravel()
+        self.bar_v = [scene.clips[c].vertices for c in self.frame.bars]
+        self.bar_dofs = np.concatenate([(3 * v[:, None] + np.arange(3)).ravel() for v in self.bar_v])
+        self.n = 3 * len(self.free_v) + 1
+        self.free_c = []
+        self.mass_clip = np.array([clip.mass for clip in scene.clips])
+
+    def place(self, q: float):
+        """Bar vertex positions (n, 3) and their first and second derivatives, bar rotations and
+        translations (C, 3, 3), (C, 3)."""
+        X, C = self.scene.X, len(self.scene.clips)
+        R, t = np.zeros((C, 3, 3)), np.zeros((C, 3))
+        out = [[], [], []]
+        for i, c in enumerate(self.frame.bars):
+            R[c], t[c], x, dx, ddx = self.frame.bar(i, q, X[self.bar_v[i]])
+            out[0].append(x), out[1].append(dx), out[2].append(ddx)
+        return [np.concatenate(o) for o in out], R, t
+
+    def _config(self, ref: State, d: np.ndarray):
+        q = ref.q + d[-1]
+        (xb, dxb, ddxb), R, t = self.place(q)
+        x = ref.x.copy()
+        x[self.free_v] += d[:-1].reshape(-1, 3)
+        x[np.concatenate(self.bar_v)] = xb
+        return q, x, dxb, ddxb, R, t
+
+    def _frame_energy(self, ref: State, load: Load, q: float):
+        """Bar weights and cord work relative to ref, with d/dq and d2/dq2."""
+        g = load.gravity * GRAVITY
+        E = d1 = d2 = 0.0
+        p, dp, ddp = self.frame.pins_at(q)
+        p0 = self.frame.pins_at(ref.q)[0]
+        for i, c in enumerate(self.frame.bars):
+            j = (i + 1) % 4
+            m = self.mass_clip[c]
+            E -= m * g @ ((p[i] + p[j]) - (p0[i] + p0[j])) / 2
+            d1 -= m * g @ (dp[i] + dp[j]) / 2
+            d2 -= m * g @ (ddp[i] + ddp[j]) / 2
+        for k, cord in enumerate(self.scene.cords):
+            if cord.clip != self.frame.loaded:
+                raise WorldError(f"{self.label}: cord {cord.name!r} must pull the frame's loaded bar")
+            T = load.tension[k]
+            r, r0 = cord.pulley - p[2], cord.pulley - p0[2]
+            L, L0 = np.linalg.norm(r), np.linalg.norm(r0)
+            u = r / L
+            E += T * (r @ r - r0 @ r0) / (L + L0)        # T (|r| - |r0|), stable
+            d1 -= T * u @ dp[2]
+            d2 += -T * u @ ddp[2] + T * (dp[2] @ dp[2] - (u @ dp[2]) ** 2) / L
+        return E, d1, d2
+
+    def energy(self, ref: State, load: Load, d: np.ndarray, frozen=None):
+        q, x, dxb, ddxb, _, _ = self._config(ref, d)
+        base = Load(np.zeros(0), np.zeros((0, 3)), load.gravity, load.time)
+        E, g, parts = self.full.energy(State(ref.x, np.zeros((0, 3)), ref.z, ref.time), base,
+                                       (x - ref.x).ravel(), frozen)
+        Ef, d1, d2 = self._frame_energy(ref, load, q)
+        gq = float(g[self.bar_dofs] @ dxb.ravel()) + d1
+        s = float(g[self.bar_dofs] @ ddxb.ravel()) + d2
+        rows = np.concatenate([self.free_dofs, self.bar_dofs])
+        cols = np.concatenate([np.arange(len(self.free_dofs)), np.full(len(self.bar_dofs), self.n - 1)])
+        P = sp.csc_matrix((np.concatenate([np.ones(len(self.free_dofs)), dxb.ravel()]), (rows, cols)),
+                          shape=(3 * self.scene.mesh.n, self.n))
+        return E + Ef, np.concatenate([g[self.free_dofs], [gq]]), (parts, P, s)
+
+    def hessian(self, parts, project: bool = False):
+        full, P, s = parts
+        H = self.full.hessian(full, project)
+        n = self.n - 1
+        s = max(s, 0.0) if project else s
+        return (P.T @ H @ P + sp.csc_matrix(([s], ([n], [n])), shape=(n + 1, n + 1))).tocsc()
+
+    def reference(self, state: State, load_from: Load, load_to: Load) -> State:
+        return state
+
+    def advance(self, ref: State, d: np.ndarray) -> State:
+        q, x, _, _, R, t = self._config(ref, d)
+        return replace(ref, x=x, t=t, q=q, R=R)
+
+    def force_scale(self, load: Load) -> float:
+        mass = self.scene.mesh.mass.sum() + self.mass_clip.sum()
+        return max(G_ABS * load.gravity * mass + np.abs(load.tension).sum(), 1e-6)
 
 
 def simulate(scene: Scene, loads: list[Load], label: str = "", progress=None) -> list[State]:
     """Quasi-static equilibrium of every frame in sequence, each warm-started from the last;
     frame 0 is reached from the rest placement under zero load."""
-    solver = Solver(scene, label)
+    solver = Solver(scene, label) if scene.frame is None else FrameSolver(scene, label)
     state, prev = scene.rest_state(), scene.zero_load()
     out = []
     for f, load in enumerate(loads):

@@ -1,0 +1,94 @@
+"""Strain-space interpolation of per-element material parameters (Bickel et al. 2009, notes ch. 4).
+
+Per element, p(eps) = sum_i w_i phi(||eps - eps_i||) with the biharmonic kernel phi(r) = r
+[Carr et al. 01], w from the M x M system Phi w = p(eps_i) over the element's samples (no
+polynomial term: the notes use none, and the distance matrix of distinct points is nonsingular).
+Two practical guards, both documented in docs/tissue.md: samples of one element closer than
+`merge_radius` in strain are averaged into one (examples that barely strain an element all sit
+near eps = 0, and near-duplicate centres make Phi singular), and evaluations are clipped to the
+range of the element's sample values (phi = r extrapolates linearly without bound).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class RBFModel:
+    centres: np.ndarray     # (n, M, 6) per element strain samples (padded)
+    weights: np.ndarray     # (n, M, k)
+    valid: np.ndarray       # (n, M) bool
+    lo: np.ndarray          # (n, k) clip range
+    hi: np.ndarray          # (n, k)
+
+    @property
+    def n_samples(self):
+        return self.valid.sum(1)
+
+
+def _merge(eps, vals, radius):
+    """Greedy clustering of one element's samples within `radius`: cluster means."""
+    M = len(eps)
+    if radius <= 0 or M < 2:
+        return eps, vals
+    d = np.linalg.norm(eps[:, None] - eps[None], axis=-1)
+    label = -np.ones(M, np.int64)
+    k = 0
+    for i in np.argsort(np.linalg.norm(eps, axis=1)):
+        if label[i] >= 0:
+            continue
+        label[(d[i] <= radius) & (label < 0)] = k
+        k += 1
+    ce = np.array([eps[label == j].mean(0) for j in range(k)])
+    cv = np.array([vals[label == j].mean(0) for j in range(k)])
+    return ce, cv
+
+
+def fit_rbf(eps, values, merge_radius=1e-3):
+    """Solve the M x M system Phi w = p(eps_i) of every element (notes ch. 4).
+
+    eps: (M, n, 6) strain of each element in each example; values: (M, n, k) fitted parameters."""
+    eps = np.asarray(eps, float)
+    values = np.asarray(values, float)
+    M, n, _ = eps.shape
+    k = values.shape[-1]
+    C = np.zeros((n, M, 6))
+    P = np.zeros((n, M, k))
+    valid = np.zeros((n, M), bool)
+    for e in range(n):
+        ce, cv = _merge(eps[:, e], values[:, e], merge_radius)
+        m = len(ce)
+        C[e, :m], P[e, :m], valid[e, :m] = ce, cv, True
+    R = np.linalg.norm(C[:, :, None] - C[:, None], axis=-1)          # phi(r) = r
+    both = valid[:, :, None] & valid[:, None, :]
+    Phi = np.where(both, R, 0.0) + np.where(~valid, 1.0, 0.0)[:, :, None] * np.eye(M)[None]
+    # one sample: phi(0) = 0 makes the 1 x 1 system singular; the clip range [p, p] gives the constant
+    Phi[valid.sum(1) == 1, 0, 0] = 1.0
+    W = np.linalg.solve(Phi, np.where(valid[..., None], P, 0.0))
+    lo = np.min(np.where(valid[..., None], P, np.inf), axis=1)
+    hi = np.max(np.where(valid[..., None], P, -np.inf), axis=1)
+    return RBFModel(C, W, valid, lo, hi)
+
+
+def evaluate(model: RBFModel, eps):
+    """p(eps) = sum_i w_i phi(||eps - eps_i||) per element (notes ch. 4), clipped to the samples' range; eps (n, 6)."""
+    r = np.linalg.norm(np.asarray(eps)[:, None, :] - model.centres, axis=-1)   # (n, M)
+    r = np.where(model.valid, r, 0.0)
+    p = np.einsum("nm,nmk->nk", r, model.weights)
+    return np.clip(p, model.lo, model.hi)
+
+
+def evaluate_gradient(model: RBFModel, eps):
+    """p(eps) (n, k) and dp/deps (n, k, 6): sum_i w_i (eps - eps_i) / ||eps - eps_i|| (zero where
+    the value is clipped, and the kink at a centre contributes nothing: a subgradient)."""
+    d = np.asarray(eps)[:, None, :] - model.centres                     # (n, M, 6)
+    r = np.linalg.norm(d, axis=-1)
+    live = model.valid & (r > 1e-14)
+    r = np.where(model.valid, r, 0.0)
+    p = np.einsum("nm,nmk->nk", r, model.weights)
+    unit = np.where(live[..., None], d / np.where(live, r, 1.0)[..., None], 0.0)
+    g = np.einsum("nmj,nmk->nkj", unit, model.weights)
+    inside = (p > model.lo) & (p < model.hi)
+    return np.clip(p, model.lo, model.hi), g * inside[..., None]

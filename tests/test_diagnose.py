@@ -1,0 +1,152 @@
+"""Hidden effects, found blind. The virtual rig injects one effect (or two, or none) at a magnitude
+drawn from the seed inside the effect's stated range (rig.virtual.effects.RANGES); the test writes
+it into the specimen's world: block, which only rig/virtual reads, and runs the pipeline through
+Snakemake (one DAG, all specimens, two cores). Each specimen measures the same experiments
+whatever is hidden in it; the diagnosis sees only the bundles.
+
+Small specimens (a 10-division world, a 6-division fit, two load cycles, 10 frames per test); bench/bench_diagnose.py
+runs more seeds and prints the rates."""
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from rig.virtual.effects import draw_effect
+
+REPO = Path(__file__).resolve().parents[1]
+SEED = int(os.environ.get("DDSIM_TEST_SEED", "2012"))
+
+MEMBRANE = ["stretch_warp", "stretch_weft"]
+BENDING = ["bend_warp", "bend_weft"]
+# cause -> experiments the specimen measures (a bending cause needs a bending test)
+CAUSES = {"hysteresis": MEMBRANE, "strain_stiffening": MEMBRANE, "anisotropy": MEMBRANE,
+          "poisson_coupling": MEMBRANE, "rate_dependence": MEMBRANE, "heterogeneity": MEMBRANE + BENDING,
+          "force_sensor_offset": MEMBRANE, "time_offset": MEMBRANE,
+          "bending_nonlinearity": BENDING, "bending_anisotropy": BENDING}
+N_NULL = int(os.environ.get("DDSIM_TEST_NULL", "4"))
+
+
+def world(seed, effects, glitches=()):
+    return {"truth": {"synthetic": "stvk_isotropic"}, "divisions": 10, "seed": int(seed),
+            "noise": {"position_m": 3.0e-4, "force_rel": 0.01, "force_offset_N": 0.005},
+            "protocol": {"max_force_N": 1.5, "cycles": 2, "frames_per_ramp": 3, "hold_frames": 2,
+                         "rate_factors": [1, 3]},
+            "effects": list(effects), "glitches": list(glitches)}
+
+
+def specimens():
+    base = yaml.safe_load((REPO / "config" / "config.yaml").read_text())["cloth_experiments"]
+    rng = np.random.default_rng(SEED)
+    out = {}
+    for i, (cause, exps) in enumerate(CAUSES.items()):
+        eff = draw_effect(cause, int(rng.integers(1 << 30)))
+        out[f"hide-{cause}"] = ({"kind": "cloth", "world": world(100 + i, [eff]), "experiments": exps,
+                                 "diagnose": {}}, [eff])
+    for k in range(N_NULL):
+        exps = MEMBRANE if k % 2 == 0 else BENDING
+        out[f"null-{k}"] = ({"kind": "cloth", "world": world(200 + k, []), "experiments": exps, "diagnose": {}}, [])
+    two = [draw_effect("anisotropy", int(rng.integers(1 << 30))), draw_effect("hysteresis", int(rng.integers(1 << 30)))]
+    out["two-effects"] = ({"kind": "cloth", "world": world(300, two), "experiments": MEMBRANE, "diagnose": {}}, two)
+    glitchy = [{"type": "force_dropout"}, {"type": "marker_loss"}]
+    out["null-glitches"] = ({"kind": "cloth", "world": world(400, [], glitchy), "experiments": MEMBRANE,
+                             "diagnose": {}}, [])
+    return out, base
+
+
+def snakemake(workdir, *targets):
+    exe = Path(sys.executable).with_name("snakemake")
+    cmd = [str(exe), "-s", str(REPO / "Snakefile"), "-d", str(workdir), "--configfile", str(workdir / "config.yaml"),
+           "--replace-workflow-config", "-c2", *targets]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=3000)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("diagnose")
+    specs, catalog = specimens()
+    cfg = {"seed": 1, "models": ["stvk"], "cloth_experiments": catalog,
+           "diagnose": {"divisions": 6, "frames_per_experiment": 10},
+           "specimens": {k: v[0] for k, v in specs.items()}}
+    (tmp / "config.yaml").write_text(yaml.safe_dump(cfg))
+    targets = [f"results/{s}/diagnosis.json" for s in specs]
+    r = snakemake(tmp, *targets)
+    assert r.returncode == 0, r.stderr[-5000:]
+    docs = {s: json.loads((tmp / "results" / s / "diagnosis.json").read_text()) for s in specs}
+    for s, d in docs.items():
+        hidden = [e["cause"] for e in specs[s][1]]
+        found = [(f["cause"], round(f["gain"], 3)) for f in d["findings"]]
+        print(f"{s}: hidden {hidden} ({[round(e['magnitude'], 3) for e in specs[s][1]]}) -> found {found} "
+              f"in {d['seconds']:.0f} s")
+    return tmp, specs, docs
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("cause", list(CAUSES))
+def test_hidden_cause_is_named_first_with_a_30_percent_gain(run, cause):
+    _, specs, docs = run
+    d = docs[f"hide-{cause}"]
+    assert d["findings"], f"{cause} hidden, nothing found: {d['rounds'][0]['candidates']}"
+    first = d["findings"][0]
+    assert first["cause"] == cause, [f["cause"] for f in d["findings"]]
+    assert first["gain"] >= 0.30
+    assert first["heldout_error_after"]["mm"] < first["heldout_error_before"]["mm"]
+    if cause == "heterogeneity":
+        eff = specs["hide-heterogeneity"][1][0]
+        from rig.virtual.effects import parse_effects      # the truth, for the check only
+        centre = np.asarray(parse_effects([eff], seed=specs["hide-heterogeneity"][0]["world"]["seed"])[0]["center_m"])
+        got = np.asarray(first["location"]["center_m"])
+        print("patch centre true", centre, "found", got)
+        assert np.linalg.norm(got - centre) <= 0.015
+    if cause == "time_offset":
+        assert first["offset"]["seconds"] == pytest.approx(specs["hide-time_offset"][1][0]["magnitude"], rel=0.3)
+
+
+@pytest.mark.slow
+def test_null_datasets_report_nothing(run):
+    _, specs, docs = run
+    flagged = [s for s in docs if s.startswith("null") and docs[s]["findings"]]
+    assert len(flagged) <= max(1, (N_NULL + 1) // 10), {s: docs[s]["result"] for s in flagged}
+
+
+@pytest.mark.slow
+def test_two_effects_are_both_found(run):
+    _, specs, docs = run
+    found = {f["cause"] for f in docs["two-effects"]["findings"]}
+    assert {"anisotropy", "hysteresis"} <= found, found
+
+
+@pytest.mark.slow
+def test_glitches_are_down_weighted_not_named(run):
+    _, _, docs = run
+    d = docs["null-glitches"]
+    assert not d["findings"], d["result"]
+    assert d["robust"]["force_repairs"], "the misread force frame is not reported"
+
+
+@pytest.mark.slow
+def test_diagnose_on_the_bundles_alone_gives_the_same_answer(run, tmp_path):
+    """The stage reads nothing but the bundles: copied into an empty folder, `ddsim diagnose` gives
+    the same findings as the Snakemake run."""
+    tmp, specs, docs = run
+    s = "hide-time_offset"
+    alone = tmp_path / "alone"
+    for e in specs[s][0]["experiments"]:
+        shutil.copytree(tmp / "results" / s / "measured" / e, alone / e)
+    cfg = json.dumps({"divisions": 6, "frames_per_experiment": 10, "seed": 1})
+    exe = Path(sys.executable).with_name("ddsim")
+    r = subprocess.run([str(exe), "diagnose", "--config", cfg, "--out", str(tmp_path / "d.json"), "--md",
+                        str(tmp_path / "d.md"), "--plots", str(tmp_path / "plots"),
+                        *[str(alone / e) for e in specs[s][0]["experiments"]]],
+                       capture_output=True, text=True, cwd=tmp_path, timeout=1200)
+    assert r.returncode == 0, r.stderr[-3000:]
+    got = json.loads((tmp_path / "d.json").read_text())
+    assert [f["cause"] for f in got["findings"]] == [f["cause"] for f in docs[s]["findings"]]
+    assert [round(f["gain"], 6) for f in got["findings"]] == [round(f["gain"], 6) for f in docs[s]["findings"]]
+    assert (tmp_path / "d.md").read_text().startswith("# Diagnosis")
+    assert any(p.name == "diagnose_residuals.png" for p in (tmp_path / "plots").iterdir())
