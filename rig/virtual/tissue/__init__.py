@@ -26,7 +26,7 @@ from ddsim.io.bundle import Bundle, Clip, Markers, Probe, Support
 from . import sensors
 from .mesh import FACE, PILLOW, SolidMesh, face_thickness, locate_above, specimen_mesh, vertex_normals
 from .world import Probe as DiscProbe
-from .world import Scene, SurfaceSamples, disc_distance, inclusion_factor, load_truth
+from .world import Scene, SurfaceSamples, inclusion_factor, load_truth
 
 GRAVITY = np.array([0.0, 0.0, -9.81])
 NOISE = {"position_m": 3e-4, "force_rel": 0.02, "force_offset_N": 0.01, "reading_counts": 2.0,
@@ -130,13 +130,16 @@ class WorldError(RuntimeError):
 
 
 def _predict(scene: Scene, x, x_prev, nodes):
-    """Start of a sub-step: the last (equal) increment's motion again, then the surface
-    nodes the disc would hold inside it projected onto its surface; held dofs stay put."""
+    """Start of a sub-step: the last (equal) increment's motion again, then the surface nodes
+    under the disc that would be behind its face carried forward onto it along the axis (never
+    sideways: that would wrap them round the rim); held dofs stay put."""
     probe = scene.probe
     y = 2 * x - x_prev if x_prev is not None else x.copy()
-    phi, grad = disc_distance(y[nodes], probe.tip, probe.axis, probe.radius, probe.rim)
-    inside = phi < 0
-    y[nodes[inside]] -= phi[inside, None] * grad[inside]
+    rel = y[nodes] - probe.tip
+    h = rel @ probe.axis
+    r = np.linalg.norm(rel - h[:, None] * probe.axis, axis=1)
+    behind = (h < 0) & (r < probe.radius)
+    y[nodes[behind]] -= h[behind, None] * probe.axis
     flat, held = y.ravel(), np.ones(y.size, bool)
     held[scene.free] = False
     flat[held] = x.ravel()[held]

@@ -171,10 +171,10 @@ def disc_distance(p: np.ndarray, tip: np.ndarray, axis: np.ndarray, radius: floa
     dist = np.hypot(dr, dh)
     safe = np.where(dist > 0, dist, 1.0)
     grad = np.where(out[:, None], (dr / safe)[:, None] * e_r + (dh / safe)[:, None] * axis, 0.0)
-    # inside the core: the nearer of the side wall and the face
-    side = (r - r0) > (h + rim)
-    grad = np.where(out[:, None], grad, np.where(side[:, None], e_r, axis))
-    sd = np.where(out, dist, np.maximum(r - r0, h + rim))
+    # inside the core (deeper than the rim behind the face): out through the face, along the axis
+    # (the material came in through the face; leaving by the side wall would wrap it round the disc)
+    grad = np.where(out[:, None], grad, axis)
+    sd = np.where(out, dist, h + rim)
     if not hessian:
         return sd - rim, grad
     rs = np.where(r > 1e-15, r, 1.0)
@@ -183,7 +183,7 @@ def disc_distance(p: np.ndarray, tip: np.ndarray, axis: np.ndarray, radius: floa
     H = np.where(fillet[:, None, None],
                  (np.eye(3) - np.einsum("ni,nj->nij", grad, grad) - (r0 / rs)[:, None, None] * P_theta)
                  / safe[:, None, None], 0.0)
-    wall = ((dr > 0) & (dh == 0)) | (~out & side)       # on the cylinder's side: phi = r - radius
+    wall = (dr > 0) & (dh == 0)                         # beside the cylinder: phi = r - radius
     H = np.where(wall[:, None, None], P_theta / rs[:, None, None], H)
     return sd - rim, grad, H
 
