@@ -245,9 +245,17 @@ def heldout(data, spec, opts, weights, fold_of, label):
         A = J.T @ J
         D = np.diag(np.maximum(np.diag(A), 1e-12 * max(np.max(np.diag(A), initial=0.0), 1e-30)))
         step = -np.linalg.solve(A + 1e-6 * D, J.T @ r)
-        fitted = spec.unpack(np.clip(q + step, lo, hi))
+        train = {n: fold_of[n] != k for n in fold_of}
         test = {n: fold_of[n] == k for n in fold_of}
-        evt = evaluate(data, fitted, test, weights, jacobian=False)
+        cost0 = float(r @ r)
+        evt = None
+        # the step must lower the training cost (one simulation gives the training residuals and the
+        # held-out predictions); else halve it, and at last keep the full-data fit
+        for t in (1.0, 0.5, 0.25, 0.0):
+            fitted = spec.unpack(np.clip(q + t * step, lo, hi))
+            evt = evaluate(data, fitted, train, weights, jacobian=False)
+            if evt is not None and (t == 0.0 or float(evt.r @ evt.r) <= cost0):
+                break
         if evt is None:
             log(f"  {label} fold {k}: the refitted model does not simulate")
             return None
