@@ -29,7 +29,6 @@ import numpy as np
 from ddsim.cloth import wang as W
 from ddsim.cloth.experiment import build_experiment
 from ddsim.fit import Problem, _frame_step, optimize, scale_search, strain_range
-from ddsim.solve import SolveError
 
 PRIOR_SD = 0.7            # log: neighbouring entries differ by about a factor 2
 RIDGE_SD = 3.0            # log: every entry within a factor 20 of the start (makes the prior proper)
