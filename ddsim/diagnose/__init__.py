@@ -238,7 +238,7 @@ def heldout(data, spec, opts, weights, fold_of, label):
     lo, hi = _bounds(spec)
     fold_rows = np.array([fold_of[data.exps[i].name][f] for i, f in zip(ev.row_exp, ev.row_frame)])
     K = int(opts["folds"])
-    per_frame, dists = [], {}
+    per_frame, dists, forces = [], {}, {}
     for k in range(K):
         tr = fold_rows != k
         J, r = ev.J[tr], ev.r[tr]
@@ -270,8 +270,36 @@ def heldout(data, spec, opts, weights, fold_of, label):
                 keep = W[f] >= 0.5
                 d = np.linalg.norm(np.nan_to_num(R[f]), axis=-1)[keep & (e.weight[f] > 0)]
                 dists.setdefault(e.name, []).append(d)
+        for n, v in force_errors(data, fitted, evt, test).items():
+            forces.setdefault(n, []).extend(v)
     return {"frames": per_frame, "dist": {n: np.concatenate(v) for n, v in dists.items()},
-            "seconds": time.time() - t0}
+            "force": {n: np.asarray(v) for n, v in forces.items()}, "seconds": time.time() - t0}
+
+
+def force_errors(data, spec, ev, test):
+    """Per held-out frame of an experiment with force-driven clips: the force error (N) that puts
+    the simulated clip where it was measured, dF = C^-1 (t_sim - t_measured), with C the clip's
+    compliance from the frame's tangent stiffness (linearized; history terms left out of C)."""
+    from ddsim.diagnose.model import Extended, frame_bc
+    out = {}
+    for e in data.exps:
+        sc = e.scene
+        if not sc.translating or e.name not in ev.sims:
+            continue
+        st = data.streams[e.name]
+        base = scaled_model(sc.model, spec)
+        for f in np.flatnonzero(test[e.name]):
+            x = ev.sims[e.name].xs[f]
+            bc = frame_bc(e, st, f, spec)
+            y = sc.to_y(x, bc)
+            lu = factorize(sc.reduced_hessian(x, bc, Extended(base, spec, h=float(st.dahl[f]))))
+            for j, k in enumerate(sc.translating):
+                i0 = 3 * len(sc.free) + 3 * j
+                C = lu.solve(sc.force_columns(k))[i0:i0 + 3]
+                dt = y[i0:i0 + 3] - np.asarray(bc.poses[k])[:3, 3]
+                dF = np.linalg.lstsq(C, dt, rcond=1e-8)[0]
+                out.setdefault(e.name, []).append(float(np.linalg.norm(dF)))
+    return out
 
 
 def _rms(dist, names):
@@ -310,8 +338,11 @@ def compare(before, after, opts, rng):
              (rng.choice(idx, len(idx)) for _ in range(int(opts["bootstrap"])))] if len(idx) else []
     lo, hi = np.percentile(boots, [5, 95]) if boots else (gain, gain)
     frac = float(np.sum(a[sel]) / max(np.sum(noise[sel]), 1e-300))
+    fa, fb = _rms(before.get("force", {}), affected), _rms(after.get("force", {}), affected)
+    has_force = any(m in before.get("force", {}) for m in affected)
     return {"gain": gain, "z": z, "gain_ci90": [float(lo), float(hi)], "experiments": affected,
             "before_mm": rms_a * 1e3, "after_mm": rms_b * 1e3,
+            "before_N": fa if has_force else None, "after_N": fb if has_force else None,
             "gain_rms": float(1.0 - rms_b / rms_a) if rms_a > 0 else 0.0,
             "before_over_noise": frac,
             "gain_all_experiments": float(1.0 - all_b / all_a) if all_a > 0 else 0.0,
@@ -441,8 +472,8 @@ def _finding_json(f: Finding, data):
                         "bic_after": ev["bic_after"], "heldout_whitened_sse_before": cmp["before_whitened_sse"],
                         "heldout_whitened_sse_after": cmp["after_whitened_sse"]},
            "extended_model": {"adds": cand.DESCRIPTIONS[f.cause], "parameters": f.spec.to_json()},
-           "heldout_error_before": {"mm": cmp["before_mm"]},
-           "heldout_error_after": {"mm": cmp["after_mm"]},
+           "heldout_error_before": {"mm": cmp["before_mm"], "N": cmp["before_N"]},
+           "heldout_error_after": {"mm": cmp["after_mm"], "N": cmp["after_N"]},
            "gain": cmp["gain"], "gain_ci90": cmp["gain_ci90"], "gain_rms": cmp["gain_rms"],
            "gain_experiments": cmp["experiments"], "fit_seconds": ev["fit_seconds"]}
     s = f.spec
