@@ -54,7 +54,7 @@ specimens:
   # diagnosis must find blind (only rig/virtual reads world:).
   hidden-anisotropy:
     kind: cloth
-    experiments: [stretch_warp, stretch_weft, bend_warp, bend_weft, corner_pull_1]
+    experiments: [stretch_warp, stretch_weft, shear, corner_pull_1]
     models: [stvk]
     diagnose: {}
     world:

@@ -24,12 +24,16 @@ SEED = int(os.environ.get("DDSIM_TEST_SEED", "2012"))
 
 MEMBRANE = ["stretch_warp", "stretch_weft"]
 BENDING = ["bend_warp", "bend_weft"]
-# cause -> experiments the specimen measures (a bending cause needs a bending test)
+# cause -> experiments the specimen measures (a bending cause needs a bending test). The bending
+# diagnoses take several minutes each (table contact at the edge), so CI runs the membrane and
+# sensor causes; DDSIM_TEST_ALL=1 (and bench/bench_diagnose.py) adds the bending ones.
+ALL = os.environ.get("DDSIM_TEST_ALL") == "1"
 CAUSES = {"hysteresis": MEMBRANE, "strain_stiffening": MEMBRANE, "anisotropy": MEMBRANE,
-          "poisson_coupling": MEMBRANE, "rate_dependence": MEMBRANE, "heterogeneity": MEMBRANE + BENDING,
-          "force_sensor_offset": MEMBRANE, "time_offset": MEMBRANE,
-          "bending_nonlinearity": BENDING, "bending_anisotropy": BENDING}
-N_NULL = int(os.environ.get("DDSIM_TEST_NULL", "4"))
+          "poisson_coupling": MEMBRANE, "rate_dependence": MEMBRANE, "heterogeneity": MEMBRANE + ["shear"],
+          "force_sensor_offset": MEMBRANE, "time_offset": MEMBRANE}
+if ALL:
+    CAUSES.update({"bending_nonlinearity": BENDING, "bending_anisotropy": BENDING})
+N_NULL = int(os.environ.get("DDSIM_TEST_NULL", "10" if ALL else "2"))
 
 
 def world(seed, effects, glitches=()):
@@ -49,7 +53,7 @@ def specimens():
         out[f"hide-{cause}"] = ({"kind": "cloth", "world": world(100 + i, [eff]), "experiments": exps,
                                  "diagnose": {}}, [eff])
     for k in range(N_NULL):
-        exps = MEMBRANE if k % 2 == 0 else BENDING
+        exps = MEMBRANE if (k % 2 == 0 or not ALL) else BENDING
         out[f"null-{k}"] = ({"kind": "cloth", "world": world(200 + k, []), "experiments": exps, "diagnose": {}}, [])
     two = [draw_effect("anisotropy", int(rng.integers(1 << 30))), draw_effect("hysteresis", int(rng.integers(1 << 30)))]
     out["two-effects"] = ({"kind": "cloth", "world": world(300, two), "experiments": MEMBRANE, "diagnose": {}}, two)
@@ -111,7 +115,7 @@ def test_hidden_cause_is_named_first_with_a_30_percent_gain(run, cause):
 def test_null_datasets_report_nothing(run):
     _, specs, docs = run
     flagged = [s for s in docs if s.startswith("null") and docs[s]["findings"]]
-    assert len(flagged) <= max(1, (N_NULL + 1) // 10), {s: docs[s]["result"] for s in flagged}
+    assert len(flagged) <= max(0, N_NULL // 10), {s: docs[s]["result"] for s in flagged}
 
 
 @pytest.mark.slow
