@@ -1,8 +1,9 @@
 """Soft-tissue benchmarks (printed figures, not timed tests): per-example fit time at ~1,805
 elements (the notes: ~20 min per example), one data-driven nonlinear static solve at ~1,805 and
-~8,261 elements (goal: < 50 ms at 1,805), one linear solve, peak memory.
+~8,261 elements (goal: < 50 ms at 1,805), one linear solve, peak memory, and with --bundle the
+tetrahedralize stage on a rig bundle's rest surface.
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_tissue.py [--large]
+    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_tissue.py [--large] [--bundle results/pillow/measured/poke_01]
 
 The meshes are boxes split into tets (a 120 x 120 x 60 mm pillow on a fixed plate); observations
 are synthetic (a stiff inclusion, 0.3 mm marker noise) - this measures speed, not accuracy.
@@ -84,10 +85,28 @@ def bench(div, fit=True):
     print(f"peak memory so far: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
 
 
+def bench_tets(bundle_path, targets, epsilon_rel):
+    """Stage tetrahedralize's time (fTetWild, with its element-count search) on a bundle's rest surface."""
+    from ddsim.io import read_bundle
+    from ddsim.tetrahedralize import quality, tetrahedralize
+    b = read_bundle(bundle_path)
+    for n in targets:
+        t = time.perf_counter()
+        pts, tets, info = tetrahedralize(b.rest_xyz, b.triangles, n, epsilon_rel=epsilon_rel)
+        q = quality(pts, tets)
+        print(f"tetrahedralize {bundle_path} to {n} (epsilon_rel {epsilon_rel:g}): {len(tets)} tets in "
+              f"{time.perf_counter() - t:.1f} s over {len(info['tries'])} fTetWild runs, min dihedral "
+              f"{q['min_dihedral_deg']:.1f} deg")
+
+
 if __name__ == "__main__":
     ap = argparse.ArgumentParser()
     ap.add_argument("--large", action="store_true", help="also the ~8,261-element mesh")
+    ap.add_argument("--bundle", help="a solid bundle folder: also time stage tetrahedralize on its rest surface")
+    ap.add_argument("--epsilon-rel", type=float, default=1e-3)
     a = ap.parse_args()
     bench((10, 10, 3))            # 1,800 elements
     if a.large:
         bench((15, 15, 6))        # 8,100 elements
+    if a.bundle:
+        bench_tets(a.bundle, [1805, 8261] if a.large else [1805], a.epsilon_rel)

@@ -30,6 +30,11 @@ def fits(specimen):
     return [f"results/{specimen}/fit/{m}.json" for m in specimen_models(specimen)]
 
 
+def posteriors(specimen):
+    """The posterior npz of every model (a solid data-driven fit keeps its per-element samples there)."""
+    return [f"results/{specimen}/fit/{m}.posterior.npz" for m in specimen_models(specimen)]
+
+
 def tet_mesh(specimen):
     """The tet mesh a solid specimen's fit and validation use (nothing for cloth)."""
     return [f"results/{specimen}/tet.vtu"] if is_solid(specimen) else []

@@ -2,6 +2,7 @@
 rule validate:
     input:
         fits=lambda w: fits(w.specimen),
+        posteriors=lambda w: posteriors(w.specimen),
         bundles=lambda w: bundles(w.specimen),
         tets=lambda w: tet_mesh(w.specimen),
     output:

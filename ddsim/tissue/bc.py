@@ -94,9 +94,9 @@ def reduction(n_vertices, rows: Rows) -> Reduction:
 
 def support_rows(X, supports, tol, glued=None):
     """Rows of the plane supports (vertices within `tol` of the plane, inside its edge) and of glued
-    vertices: `fixed` (and glued) holds all three components, `sliding` and `contact` the normal one
-    (a plate the specimen is pressed onto; lift-off is not modelled), plus, when nothing is held in
-    all three components, the in-plane pins of `pin_in_plane`."""
+    vertices: `fixed`, `contact` (one-sided in the rig, but the base does not slip and lift-off is
+    not modelled here) and glued vertices hold all three components, `sliding` the normal one, plus,
+    when nothing is held in all three components, the in-plane pins of `pin_in_plane`."""
     out = Rows()
     held = False
     slide = None
@@ -107,7 +107,7 @@ def support_rows(X, supports, tol, glued=None):
         if s.edge_point is not None:
             on &= (X - np.asarray(s.edge_point)) @ np.asarray(s.edge_normal) <= 0
         v = np.nonzero(on)[0]
-        if s.mode == "fixed":
+        if s.mode in ("fixed", "contact"):     # contact: no slip in-plane (the rig's static friction), no lift-off
             out = out + _fixed(v)
             held = held or len(v) > 0
         else:
@@ -158,12 +158,13 @@ class Disc:
     axis: np.ndarray
     radius: float
     stick: bool = False
+    margin: float = 0.0             # m: vertices this far beyond the rim still count as under the disc
 
     def candidates(self, X, normals, boundary):
-        """Outer-surface vertices under the footprint, facing the probe."""
+        """Outer-surface vertices under the footprint (widened by `margin`), facing the probe."""
         r = X - self.tip
         lateral = np.linalg.norm(r - np.outer(r @ self.axis, self.axis), axis=1)
-        return np.nonzero(boundary & (lateral <= self.radius) & (normals @ self.axis < -0.2))[0]
+        return np.nonzero(boundary & (lateral <= self.radius + self.margin) & (normals @ self.axis < -0.2))[0]
 
     def gap(self, x):
         """Signed penetration (tip - x) . a of positions x (> 0: on the probe's side of the disc plane)."""

@@ -98,6 +98,19 @@ def fit_homogeneous(body, exps, kind, max_iter=40):
         mu, lam = START_E / (2 * (1 + START_NU)), START_E * START_NU / ((1 + START_NU) * (1 - 2 * START_NU))
         q_start = np.log([mu, lam])
         lb, ub = np.log([0.3, 0.3]), np.log([1e9, 1e10])
+    if kind == "neo_hookean":
+        # start at the homogeneous linear fit (the same small-strain moduli): a linear solve costs a
+        # fraction of a Neo-Hookean one, and IPOPT then needs few Neo-Hookean iterations
+        q_lin, _, st_lin, _ = fit_homogeneous(body, exps, "linear", max_iter)
+        E, nu = lin.params(q_lin, 1)
+        q0 = np.log([E[0] / (2 * (1 + nu[0])), E[0] * nu[0] / ((1 + nu[0]) * (1 - 2 * nu[0]))])
+        q0 = np.clip(q0, lb + 1e-6, ub - 1e-6)
+        prob = HomogeneousProblem(body, exps, kind, q0)
+        t0 = time.time()
+        qs, cost, st = _ipopt(prob, q0, lb, ub, max_iter)
+        st["seconds"] = time.time() - t0
+        st["start"] = {"from": "homogeneous linear fit", "seconds": st_lin["seconds"]}
+        return qs, cost, st, prob
     prob = HomogeneousProblem(body, exps, kind, q_start)
     # the stiffness scale first (positions barely depend on it, the forces linearly)
     best = (np.inf, q_start)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse.linalg as spla
 
-from ddsim.solve import SolveError, factorize, newton
+from ddsim.solve import factorize, newton
 from ddsim.tissue import bc, neohookean as nh, rbf
 from ddsim.tissue.linear import parameter_vectors, params
 
@@ -58,91 +58,129 @@ class DataDrivenState:
 
     def __init__(self, mesh, model: rbf.RBFModel, u):
         n = mesh.n_elements
-        self.mesh = mesh
-        q, dq = rbf.evaluate_gradient(model, mesh.strain(u))          # (n, 2), (n, 2, 6)
-        E, nu = params(q.T.ravel(), n)
-        self.E, self.nu = E, nu
-        self.K = mesh.stiffness(E, nu)
-        vE, vN = parameter_vectors(mesh, E, nu, u)
-        self.f = np.bincount(mesh.dofs.ravel(), vE.ravel(), minlength=3 * mesh.n_vertices)   # K_e u_e = vE
-        Bf = _feature_matrix(mesh)
-        self.vE, self.vN = vE, vN
-        self.gE = np.einsum("nj,njk->nk", dq[:, 0], Bf)
-        self.gN = np.einsum("nj,njk->nk", dq[:, 1], Bf)
+        self.mesh, self.u = mesh, np.asarray(u, float).ravel()
+        q, self.dq = rbf.evaluate_gradient(model, mesh.strain(self.u))     # (n, 2), (n, 2, 6)
+        self.E, self.nu = params(q.T.ravel(), n)
+        self.K = mesh.stiffness(self.E, self.nu)
+        self.f = self.K @ self.u
+        self._parts = None
+
+    def _tangent_parts(self):
+        """(vE, vN, gE, gN): dK_e u_e / dp_e and dp_e / du_e per element (only when a tangent is needed:
+        the line search's trial states need the forces alone)."""
+        if self._parts is None:
+            vE, vN = parameter_vectors(self.mesh, self.E, self.nu, self.u)
+            Bf = _feature_matrix(self.mesh)
+            self._parts = (vE, vN, np.einsum("nj,njk->nk", self.dq[:, 0], Bf), np.einsum("nj,njk->nk", self.dq[:, 1], Bf))
+        return self._parts
 
     def tangent_apply(self, w):
         """(d f / d u) w for w (3V,)."""
         mesh = self.mesh
+        vE, vN, gE, gN = self._tangent_parts()
         we = np.asarray(w).reshape(-1)[mesh.dofs]
-        extra = self.vE * np.einsum("nk,nk->n", self.gE, we)[:, None] + self.vN * np.einsum("nk,nk->n", self.gN, we)[:, None]
+        extra = vE * np.einsum("nk,nk->n", gE, we)[:, None] + vN * np.einsum("nk,nk->n", gN, we)[:, None]
         return self.K @ w + np.bincount(mesh.dofs.ravel(), extra.ravel(), minlength=3 * mesh.n_vertices)
 
     def tangent_matrix(self):
-        Ke = self.mesh.element_stiffness(self.E, self.nu)
-        Te = Ke + self.vE[:, :, None] * self.gE[:, None, :] + self.vN[:, :, None] * self.gN[:, None, :]
-        return self.mesh.assemble(Te)
+        vE, vN, gE, gN = self._tangent_parts()
+        return self.K + self.mesh.assemble(vE[:, :, None] * gE[:, None, :] + vN[:, :, None] * gN[:, None, :])
 
 
-def solve_data_driven(body, exp, fr, model: rbf.RBFModel, active, n_steps=1, max_iter=40, tol=1e-3,
-                      u0=None, max_halvings=10):
-    """Equilibrium K(p(eps(u))) u = F of the data-driven model (notes ch. 4) with the disc's
-    prescribed displacement applied in `n_steps` increments, each solved by Newton on the reduced
-    coordinates with the exact tangent (the RBF's strain derivatives) and a backtracking line
-    search on the residual norm (the interpolant is only piecewise smooth: kinks at the samples and
-    where the clip to the samples' range starts, so convergence is superlinear only at the end).
-    Start: `u0`, e.g. the linear solve at the small-strain parameters. Converged when the Newton
-    step is below `tol` times the largest displacement; otherwise the last iterate is returned with
-    `converged` False.
-    """
+def _newton_increment(mesh, model, red, u, tol, max_iter, max_halvings, stats):
+    """Newton on one load level (the rows of `red`) from u, backtracking on the residual norm.
+    Returns (u, state, converged)."""
+    Rf, RfT = red.Rf, red.RfT
+    y = RfT @ u
+    u = red.u_g + Rf @ y
+    st = DataDrivenState(mesh, model, u)
+    r = RfT @ st.f
+    for _ in range(max_iter):
+        stats["iterations"] += 1
+        A = (RfT @ st.tangent_matrix() @ Rf).tocsc()
+        try:        # not symmetric, but its pivots are those of a stiffness
+            dy = -factorize(A).solve(r)
+            if not np.all(np.isfinite(dy)):
+                dy = -spla.splu(A).solve(r)
+        except RuntimeError:
+            return u, st, False
+        step_rel = float(np.abs(Rf @ dy).max()) / max(float(np.abs(u).max()), 1e-12)
+        stats["last_step_rel"] = step_rel
+        rn = float(np.linalg.norm(r))
+        alpha = 1.0
+        for _ in range(max_halvings + 1):
+            yn = y + alpha * dy
+            un = red.u_g + Rf @ yn
+            sn = DataDrivenState(mesh, model, un)
+            rnew = RfT @ sn.f
+            if np.linalg.norm(rnew) <= (1 - 1e-4 * alpha) * rn:
+                break
+            alpha *= 0.5
+            stats["halvings"] += 1
+        else:
+            return u, st, step_rel <= tol          # no decrease along the Newton direction: stalled
+        y, u, st, r = yn, un, sn, rnew
+        if step_rel <= tol and alpha == 1.0:
+            return u, st, True
+    return u, st, False
+
+
+def solve_data_driven(body, exp, fr, model: rbf.RBFModel, active, n_steps=1, max_iter=25, tol=1e-3,
+                      u0=None, max_halvings=6, min_increment=1 / 64, budget=200):
+    """Equilibrium K(p(eps(u))) u = F of the data-driven model (notes ch. 4) under the disc's
+    prescribed displacement, by Newton on the reduced coordinates with the exact tangent (the RBF's
+    strain derivatives) and a backtracking line search on the residual norm. Incremental loading:
+    first the whole load from `u0` (e.g. the linear solve at the small-strain parameters) when
+    given, else `n_steps` increments; an increment whose Newton stalls is halved (down to
+    `min_increment` of the load) and retried from the last converged level, a converged one lets
+    the next grow again. The interpolant is only piecewise smooth (kinks at the samples and where
+    the clip to the samples' range starts) and a secant law can fold, hence the line search and
+    the bisection. Converged when the full Newton step is below `tol` times the largest
+    displacement; otherwise the last full-load iterate (of the attempt from `u0`, else of the
+    last increment tried) is returned with `converged` False."""
     mesh = body.mesh
     V = mesh.n_vertices
-    u = np.zeros(3 * V) if u0 is None else np.asarray(u0, float).ravel().copy()
-    total = halvings = direct = 0
-    converged = True
-    step_rel = 0.0
+    stats = {"iterations": 0, "halvings": 0, "last_step_rel": 0.0, "cutbacks": 0}
+    reds = {}
+
+    def red_at(lam):
+        if lam not in reds:
+            red = bc.reduction(V, _rows(body.X, exp, fr, active, lam))
+            red.RfT = red.Rf.T.tocsr()
+            reds[lam] = red
+        return reds[lam]
+
+    converged = False
     st = None
-    history = []
-    for k in range(1, n_steps + 1):
-        red = bc.reduction(V, _rows(body.X, exp, fr, active, k / n_steps))
-        Rf, RfT = red.Rf, red.Rf.T.tocsr()
-        y = RfT @ u
-        u = red.u_g + Rf @ y
-        st = DataDrivenState(mesh, model, u)
-        r = RfT @ st.f
-        done = False
-        for it in range(max_iter):
-            total += 1
-            try:        # the tangent is not symmetric, but its pivots are those of a stiffness
-                dy = -factorize((RfT @ st.tangent_matrix() @ Rf).tocsc()).solve(r)
-            except RuntimeError as err:
-                raise SolveError(f"{exp.name} frame {fr.index}: singular data-driven tangent ({err})")
-            if not np.all(np.isfinite(dy)):
-                dy = -spla.splu((RfT @ st.tangent_matrix() @ Rf).tocsc()).solve(r)
-                direct += 1
-            step_rel = float(np.abs(Rf @ dy).max()) / max(float(np.abs(u).max()), 1e-12)
-            rn = float(np.linalg.norm(r))
-            alpha, accepted = 1.0, False
-            for _ in range(max_halvings + 1):
-                yn = y + alpha * dy
-                un = red.u_g + Rf @ yn
-                sn = DataDrivenState(mesh, model, un)
-                rnew = RfT @ sn.f
-                if np.linalg.norm(rnew) <= (1 - 1e-4 * alpha) * rn or alpha * step_rel <= tol:
-                    accepted = True
+    u_full = None
+    if u0 is not None:
+        u, st, converged = _newton_increment(mesh, model, red_at(1.0), np.asarray(u0, float).ravel(), tol,
+                                             max_iter, max_halvings, stats)
+        u_full = u
+    if not converged:
+        lam, dlam = 0.0, 1.0 / max(1, n_steps if u0 is None else 2)
+        u_ok = np.zeros(3 * V)
+        while lam < 1.0 and stats["iterations"] < budget:
+            target = min(1.0, lam + dlam)
+            u, st, ok = _newton_increment(mesh, model, red_at(target), u_ok, tol, max_iter, max_halvings, stats)
+            if ok:
+                lam, u_ok = target, u
+                dlam = min(2 * dlam, 1.0)
+            else:
+                stats["cutbacks"] += 1
+                dlam *= 0.5
+                if dlam < min_increment:
                     break
-                alpha *= 0.5
-                halvings += 1
-            history.append((rn, alpha, step_rel))
-            if not accepted:
-                break
-            y, u, st, r = yn, un, sn, rnew
-            if step_rel <= tol:
-                done = True
-                break
-        converged &= done
-    return Solution(u.reshape(-1, 3), contact_force(st.f, fr, active), total,
-                    {"converged": bool(converged), "last_step_rel": step_rel, "halvings": halvings,
-                     "pivoted_solves": direct, "residual_N": float(np.linalg.norm(RfT @ st.f)), "history": history})
+        converged = lam >= 1.0
+        if not converged:
+            # the full-load Newton's last iterate (its residual only went down from the linear start),
+            # not a state at part of the load
+            u = u_full if u_full is not None else u
+            st = DataDrivenState(mesh, model, u)
+    red = red_at(1.0) if converged else None
+    residual = float(np.linalg.norm(red.RfT @ st.f)) if red is not None else float("nan")
+    return Solution(u.reshape(-1, 3), contact_force(st.f, fr, active), stats["iterations"],
+                    {"converged": bool(converged), "residual_N": residual, **stats})
 
 
 def solve_neohookean(body, exp, fr, mu, lam, active, n_steps=4, u0=None, tol_rel=1e-9):

@@ -22,6 +22,7 @@ class Body:
     boundary: np.ndarray        # (V,) bool
     L: sp.csr_matrix            # element Laplacian
     size: float                 # bounding-box diagonal (m)
+    edge: float = 0.0           # mean boundary edge length (m)
 
     @property
     def X(self):
@@ -33,8 +34,10 @@ def body(X, tets) -> Body:
     faces, _ = fem.boundary_faces(mesh.tets)
     boundary = np.zeros(len(X), bool)
     boundary[np.unique(faces)] = True
+    P = mesh.X[faces]
+    edge = float(np.mean(np.linalg.norm(P - np.roll(P, 1, axis=1), axis=-1)))
     return Body(mesh, faces, fem.vertex_normals(mesh.X, faces), boundary, fem.element_laplacian(mesh.tets),
-                float(np.linalg.norm(np.ptp(mesh.X, axis=0))))
+                float(np.linalg.norm(np.ptp(mesh.X, axis=0))), edge)
 
 
 def embed(mesh: fem.TetMesh, P, chunk=256):
@@ -145,11 +148,11 @@ def glued_vertices(body_: Body, surface, tol):
 
 
 def slide_modes(X, supports, glued, markers, tol):
-    """Marker displacement modes (M, 3, 3) of the rigid motions a frictionless plate leaves free
-    (in-plane translations, spin about the normal through the base's centroid), or None when some
-    vertex is held in all three directions (a fixed plate, a glued skull)."""
-    plane = next((s for s in supports if s.mode != "fixed"), None)
-    if plane is None or any(s.mode == "fixed" for s in supports) or len(glued):
+    """Marker displacement modes (M, 3, 3) of the rigid motions a `sliding` (frictionless) plate
+    leaves free (in-plane translations, spin about the normal through the base's centroid), or None
+    when something holds the body in-plane (a fixed or no-slip contact plate, a glued skull)."""
+    plane = next((s for s in supports if s.mode == "sliding"), None)
+    if plane is None or any(s.mode != "sliding" for s in supports) or len(glued):
         return None
     n = np.asarray(plane.normal, float)
     on = np.abs((X - np.asarray(plane.point, float)) @ n) <= tol
@@ -159,7 +162,7 @@ def slide_modes(X, supports, glued, markers, tol):
     return np.stack([np.tile(t1, (M, 1)), np.tile(t2, (M, 1)), np.cross(n, markers - c)], axis=-1)
 
 
-def experiment(bundle, body_: Body, frames=None, stick=False, support_tol=None, glued=None):
+def experiment(bundle, body_: Body, frames=None, stick=False, support_tol=None, glued=None, contact_margin=0.0):
     """Build an Experiment from a solid bundle on `body_`; `frames`: indices to keep (default all
     frames where a probe touches)."""
     name = bundle.experiment["name"]
@@ -179,7 +182,8 @@ def experiment(bundle, body_: Body, frames=None, stick=False, support_tol=None, 
     for f in range(bundle.n_frames) if frames is None else frames:
         discs, cands, forces, depth = [], [], [], 0.0
         for p in bundle.probes:
-            d = bc.Disc(np.asarray(p.tip[f], float), np.asarray(p.axis[f], float), float(p.radius_m), stick)
+            d = bc.Disc(np.asarray(p.tip[f], float), np.asarray(p.axis[f], float), float(p.radius_m), stick,
+                        contact_margin * body_.edge)
             c = d.candidates(body_.X, body_.normals, body_.boundary)
             discs.append(d)
             cands.append(c)

@@ -30,6 +30,7 @@ DEFAULTS = {
     "dd_load_steps": 1,              # data-driven load increments (Newton from the small-strain linear state)
     "dd_tol": 1e-3,                  # data-driven Newton: last step / largest displacement
     "stick": False,                  # disc contact: frictionless (False) or stuck (True) tangentially
+    "contact_margin": 0.25,          # surface vertices within radius + this x the mean surface edge are under the disc (coarse meshes)
     "regions": None,                 # {name: {"center": [x, y, z], "radius": r}} (m); default: the stiff region
     "max_iter": 30,
     "posterior": {"walkers": 24, "steps": 600, "burn": 200},
@@ -98,7 +99,7 @@ def build(bundles, body, s, frames="fit"):
     exps = []
     for b in bundles:
         fr = pick_frames(b, s["frames_per_bundle"]) if frames == "fit" else None
-        e = scene.experiment(b, body, fr, stick=s["stick"], glued=glued_surface(b))
+        e = scene.experiment(b, body, fr, stick=s["stick"], glued=glued_surface(b), contact_margin=s["contact_margin"])
         if e.frames:
             exps.append(e)
     return exps
