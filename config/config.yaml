@@ -14,6 +14,17 @@ cloth_experiments:
   corner_pull_1: {type: corner_pull, variant: 1, role: validation}
   corner_pull_2: {type: corner_pull, variant: 2, role: validation}
 
+# The pokes of the virtual pillow (Bickel et al. 2009; notes ch. 4): probe disc, site on the top
+# face (m, from its centre), depths (m). A small set for make run; config/examples/pillow.yaml
+# has the notes' 48 examples.
+tissue_experiments:
+  poke_01: {probe_diameter_m: 0.01, site_m: [-0.03, -0.03], depths_m: [0.002, 0.004, 0.006], role: fit}
+  poke_02: {probe_diameter_m: 0.02, site_m: [0.0, -0.03], depths_m: [0.003, 0.006, 0.009], role: fit}
+  poke_03: {probe_diameter_m: 0.03, site_m: [0.03, -0.03], depths_m: [0.003, 0.006, 0.009], role: fit}
+  poke_04: {probe_diameter_m: 0.01, site_m: [-0.03, 0.0], depths_m: [0.002, 0.004, 0.006], role: fit}
+  poke_05: {probe_diameter_m: 0.02, site_m: [0.0, 0.0], depths_m: [0.003, 0.006, 0.009], role: validation}
+  poke_06: {probe_diameter_m: 0.03, site_m: [0.03, 0.0], depths_m: [0.003, 0.006, 0.009], role: fit}
+
 fit:
   divisions: 10          # fitting grid: about (divisions+1)^2 vertices over the sample
   max_knots: 3           # control points per stiffness curve (insertion stops there)
@@ -64,3 +75,16 @@ specimens:
       noise: {position_m: 3.0e-4, force_rel: 0.01, force_offset_N: 0.005}
       protocol: {max_force_N: 1.5, cycles: 3, frames_per_ramp: 3, hold_frames: 2, rate_factors: [1, 3, 1]}
       effects: [{cause: anisotropy, magnitude: 1.0}]
+  # A soft solid: a foam pillow with a stiff inclusion on a plate, poked by disc probes.
+  pillow:
+    kind: solid
+    world:
+      shape: pillow
+      truth: foam_pillow
+      elements: 3000          # the world's own tet mesh (the fitter's has 1,805)
+      seed: 21
+      plate: contact
+      markers: 40
+      noise: {position_m: 3.0e-4, force_rel: 0.02, force_offset_N: 0.01, reading_counts: 2.0, miss_rate: 0.03, tilt_rad: 0.02}
+      effects: []
+    tetrahedralize: {elements: 1805, epsilon_rel: 5.0e-3, tolerance_rel: 0.3}

@@ -86,12 +86,16 @@ def test_lint_is_clean():
 
 
 def test_dry_run_of_the_default_config():
-    cfg = yaml.safe_load((ROOT / "config" / "config.yaml").read_text())
+    from ddsim.config import experiments, load_config
+    cfg = load_config(yaml.safe_load((ROOT / "config" / "config.yaml").read_text()))
     specimens = cfg["specimens"]
+    solid = [n for n, s in specimens.items() if s["kind"] == "solid"]
     counts = job_counts(snakemake("-n", "--forceall", "--nolock", "--configfile", "config/config.yaml"))
+    expected_solid = {"tetrahedralize": len(solid)} if solid else {}
     assert counts == {
-        "rig": sum(len(s.get("experiments", cfg["cloth_experiments"])) for s in specimens.values() if "world" in s),
-        "fit": sum(len(s.get("models", cfg["models"])) for s in specimens.values()),
+        "rig": sum(len(experiments(cfg, n)) for n, s in specimens.items() if "world" in s),
+        "fit": sum(len(s.get("models", cfg["models"] if s["kind"] == "cloth" else [1, 2, 3])) for s in specimens.values()),
+        **expected_solid,
         "validate": len(specimens),
         "diagnose": sum("diagnose" in s for s in specimens.values()),
         "report": 1,
