@@ -33,7 +33,7 @@ STAGES = (("stretch", ("stretch_warp", "stretch_weft"), ("stretch",)),
 
 DEFAULTS = {
     "baseline": {"model": "stvk", "isotropic": True, "bending_isotropic": True},
-    "divisions": 8, "frames_per_experiment": 0, "folds": 3, "alpha": 1e-3, "min_gain": 0.15, "z": 3.0,
+    "divisions": 8, "frames_per_experiment": 0, "folds": 3, "alpha": 1e-3, "min_gain": 0.15, "z": 2.5,
     "max_findings": 3, "max_candidates": 3, "patch_radius_m": [0.02, 0.03], "patch_grid": 9,
     "max_iter": 10, "bootstrap": 400, "seed": 0,
 }

@@ -122,6 +122,9 @@ def _bounds(spec: Spec):
         elif kind in ("friction", "viscosity"):      # dissipation is never negative
             lo.append(0.0)
             hi.append(np.inf)
+        elif kind == "friction_width":
+            lo.append(np.log(0.02))
+            hi.append(np.log(1.0))
         else:
             lo.append(-np.inf)
             hi.append(np.inf)

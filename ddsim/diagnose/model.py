@@ -48,6 +48,7 @@ class Spec:
     values: dict
     ties: dict = field(default_factory=dict)         # slave curve -> master curve
     friction: float | None = None                    # None: the term is absent
+    friction_width: float = DAHL_WIDTH               # Dahl transition, fraction of the peak load (fitted with friction)
     viscosity: float | None = None
     poisson: float | None = None
     patch: dict | None = None                        # {"amp", "center" (2,), "radius"}
@@ -84,6 +85,8 @@ class Spec:
         for name in ("friction", "viscosity", "poisson", "time_offset"):
             if getattr(self, name) is not None:
                 out.append((name, None, 1))
+        if self.friction is not None:
+            out.append(("friction_width", None, 1))
         if self.patch is not None:
             out.append(("patch", None, 1))
         if self.bias is not None:
@@ -100,6 +103,8 @@ class Spec:
                 q.append([self.patch["amp"]])
             elif kind == "bias":
                 q.append([self.bias[key]])
+            elif kind == "friction_width":
+                q.append([np.log(self.friction_width)])
             else:
                 q.append([getattr(self, kind)])
         return np.concatenate(q) if q else np.zeros(0)
@@ -114,6 +119,8 @@ class Spec:
                 out.patch["amp"] = float(v[0])
             elif kind == "bias":
                 out.bias[key] = float(v[0])
+            elif kind == "friction_width":
+                out.friction_width = float(np.exp(v[0]))
             else:
                 setattr(out, kind, float(v[0]))
             i += n
@@ -126,6 +133,8 @@ class Spec:
                 out += [f"log {key}[{j}]" for j in range(n)]
             elif kind == "bias":
                 out.append(f"bias {key} (N)")
+            elif kind == "friction_width":
+                out.append("log friction_width")
             else:
                 out.append(kind)
         return out
@@ -137,6 +146,8 @@ class Spec:
         for name in ("friction", "viscosity", "poisson", "time_offset"):
             if getattr(self, name) is not None:
                 d[name] = float(getattr(self, name))
+        if self.friction is not None:
+            d["friction_width"] = float(self.friction_width)
         if self.patch is not None:
             d["patch"] = {"amp": float(self.patch["amp"]), "center_m": [float(c) for c in self.patch["center"]],
                           "radius_m": float(self.patch["radius"])}
@@ -165,20 +176,36 @@ class Streams:
     name with their full-rate tension streams, the Dahl state per frame and the element centres."""
     cords: list                  # (clip index, name, t (T,), tension (T,), direction (Tf, 3) at frames)
     times: np.ndarray            # (Tf,) frame times
-    dahl: np.ndarray             # (Tf,) Dahl state h
+    dahl: np.ndarray             # (Tf,) Dahl state h at the default width
     tension_rate: list           # per cord: dT/dt at the frames
+    load: np.ndarray = None      # (T,) the full-rate load program (sum of cord tensions)
+    fids: np.ndarray = None
+    peak: float = 0.0
+
+    def dahl_at(self, width):
+        """(h, dh/dlog width) at the frames for a transition `width` (fraction of the peak load)."""
+        if self.peak <= 0:
+            z = np.zeros(len(self.fids))
+            return z, z
+        h, dh = dahl_state(self.load, width * self.peak, derivative=True)
+        return h[self.fids], dh[self.fids]
 
 
-def dahl_state(load, width):
-    """Dahl friction state along a load program: h -> sgn(d load) exponentially over `width`."""
-    h, out = 0.0, [0.0]
+def dahl_state(load, width, derivative=False):
+    """Dahl friction state along a load program: h -> sgn(d load) exponentially over `width`;
+    with `derivative`, also dh/d(log width)."""
+    h, dh, out, dout = 0.0, 0.0, [0.0], [0.0]
     for a, b in zip(load[:-1], load[1:]):
         d = b - a
         if abs(d) > 0:
             s = np.sign(d)
-            h = s - (s - h) * np.exp(-abs(d) / width)
+            e = np.exp(-abs(d) / width)
+            # d/dlogW of s - (s - h) e: dh e - (s - h) e |d| / W
+            dh = dh * e - (s - h) * e * abs(d) / width
+            h = s - (s - h) * e
         out.append(h)
-    return np.asarray(out)
+        dout.append(dh)
+    return (np.asarray(out), np.asarray(dout)) if derivative else np.asarray(out)
 
 
 def streams_for(exp, bundle):
@@ -196,7 +223,7 @@ def streams_for(exp, bundle):
         load = load + np.abs(T)
     peak = float(np.max(load)) if load.size else 0.0
     h = dahl_state(load, DAHL_WIDTH * peak)[fids] if peak > 0 else np.zeros(len(fids))
-    return Streams(cords, t[fids], h, rates)
+    return Streams(cords, t[fids], h, rates, load, np.asarray(fids), peak)
 
 
 def frame_bc(exp, st: Streams, f, spec: Spec):
@@ -273,8 +300,8 @@ def scaled_model(model: ClothModel, spec: Spec) -> ClothModel:
 class Extended:
     """Energy of a frame: the (scaled) cloth model plus friction, viscosity and Poisson terms."""
 
-    def __init__(self, model: ClothModel, spec: Spec, h=0.0, dt=None, prev=None):
-        self.m, self.spec, self.h, self.dt, self.prev = model, spec, h, dt, prev
+    def __init__(self, model: ClothModel, spec: Spec, h=0.0, dt=None, prev=None, dh=0.0):
+        self.m, self.spec, self.h, self.dt, self.prev, self.dh = model, spec, h, dt, prev, dh
         self.membrane = [t for t in model.terms if t.curve in MEMBRANE]
 
     def _strains(self, x):
@@ -381,12 +408,15 @@ class Extended:
             return g
 
         if s.friction is not None:
-            pairs = []
+            pairs, wpairs = [], []
             if self.prev is not None:
                 for t in self.membrane:
                     _, ge, _ = M[id(t.measure)]
-                    pairs.append((t.elems, (self.h * t.weight * np.tanh(self.prev[id(t)] / ABS_EPS))[:, None] * ge))
+                    unit = (t.weight * np.tanh(self.prev[id(t)] / ABS_EPS))[:, None] * ge
+                    pairs.append((t.elems, self.h * unit))
+                    wpairs.append((t.elems, s.friction * self.dh * unit))
             out["friction"] = col(pairs)
+            out["friction_width"] = col(wpairs)
         if s.viscosity is not None:
             pairs = []
             if self.dt and self.prev is not None:
@@ -451,10 +481,12 @@ def simulate(exp, st: Streams, spec: Spec, cache=None, jacobian=True, tol=1e-9):
     xs, preds, Js = [], [], []
     x_prev = bc_prev = None
     prev_strain = prev_grads = dx_prev = None
+    hs, dhs = st.dahl_at(spec.friction_width) if spec.friction is not None else (st.dahl, np.zeros(len(st.dahl)))
     for f in range(exp.n_frames):
         bc = frame_bc(exp, st, f, spec)
         dt = float(st.times[f] - st.times[f - 1]) if f > 0 else None
-        model = Extended(base, spec, h=float(st.dahl[f]), dt=dt if dt and dt > 0 else None, prev=prev_strain)
+        model = Extended(base, spec, h=float(hs[f]), dt=dt if dt and dt > 0 else None, prev=prev_strain,
+                         dh=float(dhs[f]))
         x0 = cache.get((exp.name, f)) if cache is not None else None
         fresh = initial_positions(exp, f, x_prev, bc_prev)
         try:
@@ -489,7 +521,7 @@ def _frame_jacobian(exp, st, f, spec, model, bc, x, layout, prev_grads=None, dx_
         if kind == "curve":
             if key in ccols:
                 R[:, i:i + n] = -(sc.Bt @ ccols[key])
-        elif kind in ("friction", "viscosity", "poisson", "patch"):
+        elif kind in ("friction", "friction_width", "viscosity", "poisson", "patch"):
             R[:, i] = -(sc.Bt @ ecols[kind])
         else:
             for k, dF in fjac.get((kind, key), []):
