@@ -217,3 +217,16 @@ def test_simulated_observations_jacobian_matches_finite_differences(stretch_data
         fd = (fp - fm) / (2 * h)
         err = np.nanmax(np.abs(fd - sim.J[..., i]))
         assert err <= rel_tol * np.nanmax(np.abs(fd)) + 1e-7, (spec.names()[i], err, np.nanmax(np.abs(fd)))
+
+
+def test_untying_after_a_knot_keeps_curves_and_values_consistent(stretch_data):
+    """anisotropy after strain_stiffening: the untied weft curve takes the master's knots."""
+    from ddsim.diagnose.candidates import extend
+    from ddsim.diagnose.fitting import evaluate
+    spec = baseline_spec("stvk")
+    spec.values["stretch_warp"] = np.array([150.0])
+    ev = evaluate(stretch_data, spec, stretch_data.masks(), jacobian=False)
+    stiff = extend("strain_stiffening", spec, stretch_data, ev)
+    aniso = extend("anisotropy", stiff, stretch_data, ev)
+    assert aniso.curves["stretch_weft"].n == len(aniso.values["stretch_weft"]) == 2
+    assert evaluate(stretch_data, aniso, stretch_data.masks(), jacobian=True) is not None

@@ -83,13 +83,17 @@ def extend(cause, spec, data, ev):
         if "stretch_weft" not in spec.ties or not exps_of("stretch", "corner_pull"):
             return None
         out = spec.copy()
-        out.values["stretch_weft"] = np.array(out.values[out.ties.pop("stretch_weft")], float)
+        master = out.ties.pop("stretch_weft")
+        out.values["stretch_weft"] = np.array(out.values[master], float)
+        out.curves["stretch_weft"] = out.curves[master]        # the master's knots (after any refinement)
         return out
     if cause == "bending_anisotropy":
         if "bend_weft" not in spec.ties or not exps_of("bend"):
             return None
         out = spec.copy()
-        out.values["bend_weft"] = np.array(out.values[out.ties.pop("bend_weft")], float)
+        master = out.ties.pop("bend_weft")
+        out.values["bend_weft"] = np.array(out.values[master], float)
+        out.curves["bend_weft"] = out.curves[master]
         return out
     if cause == "strain_stiffening":
         curves = [c for c in ("stretch_warp", "stretch_weft") if c not in spec.ties and spec.curves[c].n < 3]
