@@ -90,10 +90,7 @@ def run(tmp_path_factory):
     return tmp, specs, docs
 
 
-# Known to fall short (issue 3 stays open): a quadratic stiffening is fitted well enough by a linear
-# curve over the force-controlled range that one more control point removes only ~16% of the
-# model error (z 2.5, below the 30% asked).
-WEAK = {"strain_stiffening": "one added control point removes ~16% of the model error, not 30%"}
+WEAK = {}     # cause -> reason, for a cause known to fall short (none at present)
 
 
 @pytest.mark.slow

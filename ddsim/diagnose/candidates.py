@@ -64,12 +64,16 @@ def _strain_level(data, spec, curve, ev):
 
 
 def _add_knot(spec, curves, level):
+    """Control points at half and at the full strain level reached (a linear curve gets two, so the
+    stiffness can bend upwards; a refined one gets the level only)."""
     out = spec.copy()
     for c in curves:
         cur = out.curves[c]
         if level <= 1e-9 or np.min(np.abs(cur.knots - level)) < 0.15 * level:
             return None
         new = cur.with_knot(level)
+        if cur.n == 1:
+            new = new.with_knot(0.5 * level)
         out.values[c] = cur.stiffness(out.values[c], new.knots)
         out.curves[c] = new
     return out
