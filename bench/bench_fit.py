@@ -1,34 +1,117 @@
-"""Time to fit one model (St.VK) to one specimen's five fitting experiments at a fitting mesh of
-about 1,000 vertices (goal: under 60 s on 2 cores), and peak memory. Usage: python bench/bench_fit.py [divisions]"""
+"""Time to fit one model to one specimen's five fitting experiments at a fitting mesh of about
+1,000 vertices (31 divisions; goal: under 60 s on 2 cores), per model, against a virtual-rig world
+of >= 4x the vertices, with the split of the fit time between static solves, sensitivities and
+the rest (IPOPT, residuals, knot insertion), the number of simulations (parameter vectors
+evaluated) and frame solves, and peak memory. Wall-clock and CPU seconds are both printed: on a
+shared machine the CPU time is the reproducible figure.
+
+Usage: python bench/bench_fit.py [divisions] [--world-divisions N] [--models stvk,spring,...]
+                                 [--bundles DIR] [--posterior]
+"""
+import argparse
 import resource
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import yaml
 
-from ddsim.fit import run
+from ddsim import fit as F
+from ddsim.cloth import statics
 from rig.virtual import capture
 
 REPO = Path(__file__).resolve().parents[1]
 
-if __name__ == "__main__":
-    div = int(sys.argv[1]) if len(sys.argv) > 1 else 31
-    cfg = yaml.safe_load((REPO / "config" / "config.yaml").read_text())
-    spec = {"name": "bench", "kind": "cloth", "world": cfg["specimens"]["synthetic-stvk"]["world"]}
-    spec["world"]["divisions"] = max(2 * div, 24)
-    tmp = Path(tempfile.mkdtemp())
+
+class Clock:
+    """Wall and CPU seconds and call counts spent inside wrapped functions (outermost calls only)."""
+
+    def __init__(self):
+        self.t = {}
+        self.newton = 0
+
+    def wrap(self, owner, name, label):
+        fn = getattr(owner, name)
+
+        def timed(*a, **k):
+            w0, c0 = time.perf_counter(), time.process_time()
+            try:
+                out = fn(*a, **k)
+                if label == "solve":
+                    self.newton += out[1].iterations
+                return out
+            finally:
+                w, c, n = self.t.get(label, (0.0, 0.0, 0))
+                self.t[label] = (w + time.perf_counter() - w0, c + time.process_time() - c0, n + 1)
+        setattr(owner, name, timed)
+
+    def get(self, label):
+        return self.t.get(label, (0.0, 0.0, 0))
+
+
+def bundles(cfg, div, wdiv, out):
+    spec = {"name": "bench", "kind": "cloth", "world": dict(cfg["specimens"]["synthetic-stvk"]["world"])}
+    spec["world"]["divisions"] = wdiv
     paths = []
     t = time.perf_counter()
     for name, e in cfg["cloth_experiments"].items():
         if e["role"] == "fit":
-            capture({**spec, "experiment": {"name": name, **e}}, tmp / name, progress=False)
-            paths.append(tmp / name)
-    print(f"virtual rig: {time.perf_counter() - t:.1f} s for {len(paths)} experiments")
+            p = out / name
+            if not p.exists():             # a kept bundle is reused (same config, same world)
+                capture({**spec, "experiment": {"name": name, **e}}, p, progress=False)
+            paths.append(p)
+    print(f"virtual rig at {wdiv} divisions (~{(wdiv + 1) ** 2} vertices): {time.perf_counter() - t:.1f} s "
+          f"for {len(paths)} experiments ({out})")
+    return paths
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser()
+    ap.add_argument("divisions", nargs="?", type=int, default=31)
+    ap.add_argument("--world-divisions", type=int, default=None, help="default 2 x divisions (4x the vertices)")
+    ap.add_argument("--models", default="stvk,soft_constraints,spring")
+    ap.add_argument("--bundles", default=None, help="directory to keep (and reuse) the captured bundles")
+    ap.add_argument("--posterior", action="store_true", help="run the whole stage (fit + posterior) for the first model")
+    a = ap.parse_args()
+    div = a.divisions
+    wdiv = a.world_divisions or max(2 * div, 24)
+    cfg = yaml.safe_load((REPO / "config" / "config.yaml").read_text())
+    out = Path(a.bundles) if a.bundles else Path(tempfile.mkdtemp())
+    out.mkdir(parents=True, exist_ok=True)
+    paths = bundles(cfg, div, wdiv, out)
+    from ddsim.io import read_bundle
+    fitb = [read_bundle(p) for p in paths]
     fc = {**cfg["fit"], "divisions": div, "seed": 1}
-    doc = run(paths, "stvk", fc, tmp / "fit.json", tmp / "post.npz", tmp / "plots")
-    v = (div + 1) ** 2
-    print(f"fit St.VK at {div} divisions (~{v} vertices): {doc['fit_seconds']:.1f} s fit "
-          f"(goal 60 s: ratio {doc['fit_seconds'] / 60:.2f}), posterior {doc['posterior']['seconds']:.1f} s")
+    step = F._frame_step(fc, fitb)
+
+    clock = Clock()
+    clock.wrap(statics.Scene, "solve", "solve")
+    clock.wrap(statics.Scene, "sensitivities", "sensitivities")
+    clock.wrap(F.Problem, "evaluate", "evaluate")
+    from ddsim.cloth.models import ClothModel
+    clock.wrap(ClothModel, "basis_gradients", "basis")
+    rows = []
+    for model in [m for m in a.models.split(",") if m]:
+        clock.t.clear()
+        clock.newton = 0
+        w0, c0 = time.perf_counter(), time.process_time()
+        res, exps, _ = F.fit_model(fitb, model, div, fc.get("max_knots", 3), fc.get("max_iter", 40), step)
+        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+        V = exps[0].scene.model.mesh.n_vertices
+        ev, so, se, ba = clock.get("evaluate"), clock.get("solve"), clock.get("sensitivities"), clock.get("basis")
+        sims = sum(s.get("evaluations", 0) for s in res["stages"])
+        rows.append((model, wall, cpu))
+        print(f"{model}: fit at {div} divisions ({V} vertices, {sum(e.n_frames for e in exps)} frames): "
+              f"{wall:.1f} s wall, {cpu:.1f} s CPU (goal 60 s: ratio {wall / 60:.2f} wall, {cpu / 60:.2f} CPU)")
+        print(f"    static solves {so[1]:.1f} s CPU ({so[2]} frame solves, {clock.newton} Newton iterations), "
+              f"sensitivities {se[1] + ba[1]:.1f} s CPU ({se[2]} frames; dg/dc {ba[1]:.1f} s), "
+              f"IPOPT + residuals + the rest {cpu - so[1] - se[1] - ba[1]:.1f} s CPU; "
+              f"{sims} simulations (parameter vectors evaluated, {ev[2]} calls)")
+        for s in res["stages"]:
+            if not s.get("skipped"):
+                print(f"    stage {s['stage']}: cost {s['cost']:.5g}, {s['evaluations']} simulations, knots "
+                      + ", ".join(f"{c}: {len(res['parameters'][c]['knots'])}" for c in res['parameters']))
+    if a.posterior:
+        doc = F.run(paths, a.models.split(",")[0], fc, out / "fit.json", out / "post.npz", out / "plots")
+        print(f"stage fit {a.models.split(',')[0]}: {doc['fit_seconds']:.1f} s fit, posterior {doc['posterior']['seconds']:.1f} s")
     print(f"peak memory {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")

@@ -23,6 +23,7 @@ STAGES = (("stretch", ("stretch_warp", "stretch_weft"), ("stretch",)),
           ("bend", ("bend_warp", "bend_weft"), ("bend",)))
 LOG_BOUNDS = {"membrane": (np.log(1e-2), np.log(1e6)), "bending": (np.log(1e-12), np.log(1e2))}
 POSITION_FLOOR = 1e-4      # m: residual scale when a bundle states no position noise
+PREDICT_MAX_LOG_STEP = 1.0  # largest log-parameter step over which a solve starts from the first-order prediction
 
 
 def log(msg):
@@ -38,6 +39,10 @@ class Problem:
     free: tuple                       # curve names being fitted
     cache: dict = field(default_factory=dict)
     n_evals: int = 0
+    # per frame: (signature, q) of the cached solution, and (signature, dx/dq) of the last Jacobian,
+    # for a first-order prediction of the next solve's start (fewer Newton iterations)
+    _at: dict = field(default_factory=dict, repr=False)
+    _tangent: dict = field(default_factory=dict, repr=False)
 
     def forget(self):
         """Drop this problem's cached frames (the cache may hold other stages' too)."""
@@ -57,11 +62,26 @@ class Problem:
         v = self.values if values is None else values
         return np.concatenate([np.log(np.asarray(v[c], float)) for c in self.free])
 
+    def _signature(self):
+        return tuple((c, tuple(self.curves[c].knots)) for c in self.free)
+
+    def _start(self, key, x0, q, sig):
+        """The cached solution moved along its last sensitivity dx/dq to q (a first-order
+        prediction), when both belong to this parameterization and the step is moderate."""
+        at, tg = self._at.get(key), self._tangent.get(key)
+        if at is None or tg is None or at[0] != sig or tg[0] != sig or len(at[1]) != len(q):
+            return x0
+        dq = q - at[1]
+        if not np.any(dq) or np.abs(dq).max() > PREDICT_MAX_LOG_STEP:
+            return x0
+        return x0 + (tg[1] @ dq).reshape(x0.shape)
+
     def evaluate(self, q, jacobian=True):
         """Stacked weighted residuals r (N,) and, if asked, J = dr/dq (N, nq)."""
         vals = self.unpack(q)
         rs, Js = [], []
         self.n_evals += 1
+        sig = self._signature()
         for e in self.experiments:
             model = e.scene.model.with_curves(self.curves, vals)
             sigma = max(e.noise.get("position_m", 0.0), POSITION_FLOOR)
@@ -69,15 +89,21 @@ class Problem:
             R, Jf = [], []
             for f in range(e.n_frames):
                 bc = e.frames[f]
-                x0 = self.cache.get((e.name, f))
+                key = (e.name, f)
+                x0 = self.cache.get(key)
                 if x0 is None:
                     x0 = initial_positions(e, f, x_prev, bc_prev)
+                else:
+                    x0 = self._start(key, x0, q, sig)
                 x, info = e.scene.solve(bc, x0, model, label=f"{e.name} frame {f}")
-                self.cache[(e.name, f)] = x
+                self.cache[key] = x
+                self._at[key] = (sig, np.array(q, float))
                 x_prev, bc_prev = x, bc
                 R.append(e.residual(f, x))
                 if jacobian:
-                    Jf.append(self._frame_jacobian(e, model, bc, x, vals))
+                    dp, dx = self._frame_jacobian(e, model, bc, x, vals, return_dx=True)
+                    self._tangent[key] = (sig, np.asarray(dx))
+                    Jf.append(dp)
             R = np.asarray(R)
             W = e.weight / sigma ** 2
             if e.translation_invariant:
@@ -199,13 +225,13 @@ def _bounds(problem, q0, span):
     return np.maximum(lo, q0 - span), np.minimum(hi, q0 + span)
 
 
-def optimize(problem: Problem, max_iter=40, span=np.log(20.0), recentre=3, budget=150):
+def optimize(problem: Problem, max_iter=40, span=np.log(20.0), recentre=3, budget=150, wall_time=120.0):
     """Minimize 1/2 |r(q)|^2 over log control-point values with IPOPT (CasADi nlpsol), within
-    `budget` simulations (then the best point seen is kept)."""
+    `budget` simulations and `wall_time` seconds per IPOPT run (then the best point seen is kept)."""
     for _ in range(recentre):
         q0 = problem.pack()
         lb, ub = _bounds(problem, q0, span)
-        qs, cost, st = _ipopt(problem, q0, lb, ub, max_iter, budget)
+        qs, cost, st = _ipopt(problem, q0, lb, ub, max_iter, budget, wall_time)
         at_bound = np.any((np.isclose(qs, lb, atol=1e-3) & (lb > q0 - span - 1e-9) & (lb > -np.inf))
                           | np.isclose(qs, ub, atol=1e-3))
         if not at_bound:
@@ -213,7 +239,7 @@ def optimize(problem: Problem, max_iter=40, span=np.log(20.0), recentre=3, budge
     return qs, cost, st
 
 
-def _ipopt(problem, q0, lb, ub, max_iter, budget=None):
+def _ipopt(problem, q0, lb, ub, max_iter, budget=None, wall_time=120.0):
     n = len(q0)
     memo = _Memo(problem, budget)
     obj = _callbacks(memo, n)
@@ -224,7 +250,7 @@ def _ipopt(problem, q0, lb, ub, max_iter, budget=None):
                         "ipopt.tol": 1e-6, "ipopt.acceptable_tol": 1e-3, "ipopt.acceptable_iter": 2,
                         "ipopt.acceptable_obj_change_tol": 1e-6, "ipopt.mu_strategy": "adaptive",
                         "ipopt.hessian_approximation": "exact", "ipopt.sb": "yes",
-                        "ipopt.max_wall_time": 120.0})
+                        "ipopt.max_wall_time": float(wall_time)})
     try:
         sol = solver(x0=q0, lbx=lb, ubx=ub)
         qs = np.asarray(sol["x"]).ravel()
@@ -246,16 +272,42 @@ def _ipopt(problem, q0, lb, ub, max_iter, budget=None):
 
 
 def scale_search(problem: Problem, factors=(0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0)):
-    """Coarse search of one common factor on the free curves: a safe start for Newton and IPOPT."""
+    """Coarse search of one common factor on the free curves: a safe start for Newton and IPOPT.
+    The cost is unimodal in the factor, so the grid is walked from the factor nearest 1 towards the
+    side that improves, and the walk stops where the cost rises again (the same minimum as the
+    whole grid, with far fewer simulations and none at the extreme factors, the costliest to solve)."""
     base = problem.pack()
     best = (np.inf, 0.0)
-    for f in factors:
-        problem.forget()
-        try:
-            r, _ = problem.evaluate(base + np.log(f), jacobian=False)
-        except SolveError:
-            continue
-        best = min(best, (float(r @ r), np.log(f)))
+    factors = sorted(factors)
+    costs, solved = {}, {}
+    keys = [(e.name, f) for e in problem.experiments for f in range(e.n_frames)]
+
+    def cost(i):
+        if i not in costs:
+            problem.forget()
+            # start from the solutions at the nearest factor evaluated (a neighbour on the grid):
+            # far fewer Newton iterations than from the rest shape
+            near = min(solved, key=lambda j: abs(j - i), default=None)
+            if near is not None:
+                problem.cache.update(solved[near])
+            try:
+                r, _ = problem.evaluate(base + np.log(factors[i]), jacobian=False)
+                costs[i] = float(r @ r)
+                solved[i] = {k: problem.cache[k] for k in keys}
+            except SolveError:
+                costs[i] = np.inf
+        return costs[i]
+
+    i0 = int(np.argmin(np.abs(np.log(factors))))
+    for step in (1, -1):
+        i = i0
+        while 0 <= i + step < len(factors) and cost(i + step) < cost(i):
+            i += step
+        if i != i0:
+            break             # improved on this side: the other side rises (unimodal)
+    for i, c in costs.items():
+        if np.isfinite(c):
+            best = min(best, (c, np.log(factors[i])))
     problem.forget()
     problem.values = problem.unpack(base + best[1])
     return float(np.exp(best[1])), best[0]

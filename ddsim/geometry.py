@@ -32,30 +32,34 @@ def _outer_blocks(wa: np.ndarray, wb: np.ndarray, M: np.ndarray) -> np.ndarray:
     return H.reshape(n, 3 * k, 3 * k)
 
 
-def green_diag(x, tris, beta, col: int):
+def green_diag(x, tris, beta, col: int, hessian=True):
     """Green strain G_cc = (F_c . F_c - 1) / 2 (c = 0: uu, 1: vv), notes ch. 5 (St.VK)."""
     F = deformation_gradient(x, tris, beta)
     Fc = F[:, :, col]
     b = beta[:, :, col]                                     # (n, 3)
     eps = 0.5 * (np.einsum("ni,ni->n", Fc, Fc) - 1.0)
     grad = (b[:, :, None] * Fc[:, None, :]).reshape(len(b), 9)
+    if not hessian:
+        return eps, grad, None
     hess = _outer_blocks(b, b, np.broadcast_to(I3, (len(b), 3, 3)))
     return eps, grad, hess
 
 
-def green_shear(x, tris, beta):
+def green_shear(x, tris, beta, hessian=True):
     """Engineering shear strain gamma = 2 G_uv = F_u . F_v (also Baraff-Witkin's shear condition)."""
     F = deformation_gradient(x, tris, beta)
     Fu, Fv = F[:, :, 0], F[:, :, 1]
     bu, bv = beta[:, :, 0], beta[:, :, 1]
     eps = np.einsum("ni,ni->n", Fu, Fv)
     grad = (bu[:, :, None] * Fv[:, None, :] + bv[:, :, None] * Fu[:, None, :]).reshape(len(bu), 9)
+    if not hessian:
+        return eps, grad, None
     I = np.broadcast_to(I3, (len(bu), 3, 3))
     hess = _outer_blocks(bu, bv, I) + _outer_blocks(bv, bu, I)
     return eps, grad, hess
 
 
-def column_stretch(x, tris, beta, col: int):
+def column_stretch(x, tris, beta, col: int, hessian=True):
     """Baraff-Witkin stretch condition C = |F_c| - 1."""
     F = deformation_gradient(x, tris, beta)
     Fc = F[:, :, col]
@@ -64,12 +68,14 @@ def column_stretch(x, tris, beta, col: int):
     n = Fc / L[:, None]
     eps = L - 1.0
     grad = (b[:, :, None] * n[:, None, :]).reshape(len(b), 9)
+    if not hessian:
+        return eps, grad, None
     P = (I3[None] - np.einsum("ni,nj->nij", n, n)) / L[:, None, None]
     hess = _outer_blocks(b, b, P)
     return eps, grad, hess
 
 
-def spring_strain(x, pairs, rest_length):
+def spring_strain(x, pairs, rest_length, hessian=True):
     """Spring strain eps = l / l0 - 1 (notes ch. 5: k (|xi - xj| - l0) (xi - xj)/|xi - xj|)."""
     d = x[pairs[:, 1]] - x[pairs[:, 0]]
     L = np.linalg.norm(d, axis=1)
@@ -77,6 +83,8 @@ def spring_strain(x, pairs, rest_length):
     eps = L / rest_length - 1.0
     g1 = n / rest_length[:, None]
     grad = np.concatenate([-g1, g1], axis=1)
+    if not hessian:
+        return eps, grad, None
     P = (I3[None] - np.einsum("ni,nj->nij", n, n)) / (L * rest_length)[:, None, None]
     w = np.tile(np.array([-1.0, 1.0]), (len(d), 1))
     hess = _outer_blocks(w, w, P)
@@ -109,7 +117,81 @@ def dihedral_angle(x, hinges):
     return theta, -grad
 
 
+def _cross_matrices(v):
+    """[v]x (n, 3, 3) with [v]x w = v x w."""
+    C = np.zeros((len(v), 3, 3))
+    C[:, 0, 1], C[:, 0, 2], C[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    C[:, 1, 0], C[:, 2, 0], C[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+    return C
+
+
 def dihedral(x, hinges, h: float | None = None):
+    """theta, grad (n, 12) and analytic Hessian (n, 12, 12) of the signed dihedral angle of
+    dihedral_angle. With e = x_j - x_i, a = x_k - x_i, b = x_l - x_i: theta = atan2(P, Q),
+    P = -|e| e.(a x b), Q = (e x a).(b x e) = (e.b)(a.e) - (e.e)(a.b) (dihedral_angle's sine and
+    cosine times |n1||n2|), so the Hessian follows exactly from these polynomials' derivatives.
+    `h` is accepted for compatibility and ignored (the former finite-difference step)."""
+    n = len(hinges)
+    xi, xj, xk, xl = (x[hinges[:, c]] for c in range(4))
+    e, a, b = xj - xi, xk - xi, xl - xi
+    dot = lambda p, q: np.einsum("ni,ni->n", p, q)  # noqa: E731
+    w = dot(e, e)
+    le = np.sqrt(w)
+    axb, bxe, exa = np.cross(a, b), np.cross(b, e), np.cross(e, a)
+    T = dot(e, axb)
+    u, v, z = dot(e, b), dot(a, e), dot(a, b)
+    P, Q = -le * T, u * v - w * z
+    r = P * P + Q * Q
+    Zr = np.zeros((n, 3))
+
+    def lift(ye, ya, yb):
+        """A gradient in (e, a, b) as one in the 12 vertex coordinates (x_i, x_j, x_k, x_l)."""
+        return np.concatenate([-(ye + ya + yb), ye, ya, yb], axis=1)
+
+    ehat = e / le[:, None]
+    gl = lift(ehat, Zr, Zr)                           # d|e|
+    gT = lift(axb, bxe, exa)                          # d e.(a x b)
+    gu, gv = lift(b, Zr, e), lift(a, e, Zr)           # d e.b, d a.e
+    gw, gz = lift(2 * e, Zr, Zr), lift(Zr, b, a)      # d e.e, d a.b
+    gP = -(T[:, None] * gl + le[:, None] * gT)
+    gQ = v[:, None] * gu + u[:, None] * gv - z[:, None] * gw - w[:, None] * gz
+    grad = (Q[:, None] * gP - P[:, None] * gQ) / r[:, None]
+    # d2 theta = (Q d2P - P d2Q) / r - sym(grad, dr / r) / 2, dr = 2 (P dP + Q dQ) (the
+    # antisymmetric dQ dP^T - dP dQ^T terms cancel); d2P = -(T d2|e| + sym(d|e|, dT) + |e| d2T),
+    # d2Q = sym(du, dv) - sym(dz, dw) + v d2u + u d2v - z d2w - w d2z, sym(p, q) = p q^T + q p^T.
+    # The rank-one parts as sum_k p_k q_k^T + its transpose ...
+    qr, pr = Q / r, P / r
+    dr = 2 * (pr[:, None] * gP + qr[:, None] * gQ)
+    ed = lift(ehat, Zr, Zr)
+    Pm = np.stack([-qr[:, None] * gl, -pr[:, None] * gu, pr[:, None] * gz, -0.5 * grad,
+                   (0.5 * qr * T / le)[:, None] * ed], axis=1)          # (n, 5, 12)
+    Qm = np.stack([gT, gv, gw, dr, ed], axis=1)
+    Pt, Qt = Pm.transpose(0, 2, 1), Qm.transpose(0, 2, 1)
+    H = Pt @ Qm + Qt @ Pm
+    # ... and the constant-pattern 3x3 blocks S over (e, a, b), lifted by x_i = -(sum of the others)
+    I = np.broadcast_to(I3, (n, 3, 3))
+    Cb, Ca, Ce = _cross_matrices(b), _cross_matrices(a), _cross_matrices(e)
+    ql = (qr * le)[:, None, None]
+    s = lambda c: c[:, None, None] * I  # noqa: E731
+    Z3 = np.zeros((n, 3, 3))
+    S = [[s(-qr * T / le + 2 * pr * z), ql * Cb - s(pr * u), -ql * Ca - s(pr * v)],
+         [-ql * Cb - s(pr * u), Z3, ql * Ce + s(pr * w)],
+         [ql * Ca - s(pr * v), -ql * Ce + s(pr * w), Z3]]
+    Hb = H.reshape(n, 4, 3, 4, 3)
+    col = [S[0][t] + S[1][t] + S[2][t] for t in range(3)]
+    for p in range(3):
+        row = S[p][0] + S[p][1] + S[p][2]
+        Hb[:, 1 + p, :, 0, :] -= row
+        Hb[:, 0, :, 1 + p, :] -= col[p]
+        for t in range(3):
+            if p == t and p > 0:
+                continue
+            Hb[:, 1 + p, :, 1 + t, :] += S[p][t]
+    Hb[:, 0, :, 0, :] += col[0] + col[1] + col[2]
+    return np.arctan2(P, Q), grad, H
+
+
+def dihedral_fd(x, hinges, h: float | None = None):
     """theta, grad (n, 12) and Hessian (n, 12, 12); the Hessian by forward differences of the
     analytic gradient (step h, relative to the edge length), symmetrized."""
     theta, grad = dihedral_angle(x, hinges)

@@ -12,6 +12,9 @@ class SolveError(RuntimeError):
     pass
 
 
+CHORD_TOL_FACTOR = 1e-3    # chord steps continue to this fraction of the tolerance (see _newton_chord)
+
+
 @dataclass
 class NewtonInfo:
     iterations: int
@@ -27,12 +30,24 @@ def factorize(H):
                      options={"SymmetricMode": True})
 
 
-def newton(fun, y0, tol=1e-8, max_iter=200, max_step=None, label=""):
+def newton(fun, y0, tol=1e-8, max_iter=200, max_step=None, label="", grad=None):
     """Minimize fun(y) -> (E, g, H). Newton steps, regularized (H + mu D) where H is not
     positive definite along the step, backtracking (Armijo) line search on E.
 
     tol: max-norm of the gradient (force units, N). max_step: cap on the max-norm of a step (m).
+    grad: optional y -> (E, g) without the Hessian; with it the line search evaluates no Hessians
+    and, once a Newton step was taken unregularized, the next steps reuse its factorization
+    (chord steps) while each at least halves the gradient - near the solution that costs a
+    gradient instead of a Hessian assembly and a factorization per step.
     """
+    if grad is not None:
+        # where the chord variant does not converge, the plain one from the same start decides
+        try:
+            y, info = _newton_chord(fun, grad, y0, tol, max_iter, max_step, label)
+            if info.converged:
+                return y, info
+        except SolveError:
+            pass
     y = np.array(y0, dtype=float)
     E, g, H = fun(y)
     reg_count, mu = 0, 0.0
@@ -79,6 +94,87 @@ def newton(fun, y0, tol=1e-8, max_iter=200, max_step=None, label=""):
                 continue
             raise SolveError(f"{label}: line search failed (|g| = {gn:.3e})")
         y, E, g, H = y + t * step, En, gn_, Hn
+        mu = mu * 0.1 if mu > 1e-8 else 0.0
+    gn = float(np.abs(g).max())
+    return y, NewtonInfo(max_iter, E, gn, gn < tol, reg_count)
+
+
+def _newton_chord(fun, grad, y0, tol, max_iter, max_step, label):
+    """newton() with Hessian-free line searches and chord steps (see newton)."""
+    y = np.array(y0, dtype=float)
+    E, g, H = fun(y)
+    reg_count, mu, lu = 0, 0.0, None
+
+    def capped(d):
+        if max_step is not None:
+            m = np.abs(d).max()
+            if m > max_step:
+                d = d * (max_step / m)
+        return d
+
+    for it in range(max_iter):
+        gn = float(np.abs(g).max()) if g.size else 0.0
+        # a Newton step lands far below tol (quadratic convergence); chord steps converge linearly
+        # and would stop just below it, so they go on to CHORD_TOL_FACTOR tol while they contract:
+        # the solution (and a fit's objective through it) is as accurate as Newton's
+        if gn < tol and (lu is None or gn < CHORD_TOL_FACTOR * tol):
+            return y, NewtonInfo(it, E, gn, True, reg_count)
+        if lu is not None:                  # chord step: the last factorization, if it still contracts
+            d = capped(-lu.solve(g))
+            slope = float(d @ g)
+            if np.all(np.isfinite(d)) and slope < 0:
+                Ec, gc = grad(y + d)
+                if (Ec <= E + 1e-4 * slope or abs(Ec - E) <= 1e-13 * max(1.0, abs(E))) \
+                        and np.abs(gc).max() <= 0.5 * gn:
+                    y, E, g, H = y + d, Ec, gc, None
+                    continue
+            lu = None
+            if gn < tol:
+                return y, NewtonInfo(it, E, gn, True, reg_count)
+        if H is None:
+            E, g, H = fun(y)
+            gn = float(np.abs(g).max())
+            if gn < tol:
+                return y, NewtonInfo(it, E, gn, True, reg_count)
+        diag = np.abs(H.diagonal()) + 1e-12
+        step, fac = None, None
+        for _ in range(30):
+            try:
+                A = H if mu == 0 else H + sp.diags(mu * diag)
+                fac = factorize(A)
+                d = -fac.solve(g)
+                if np.all(np.isfinite(d)) and d @ g < -1e-14 * np.linalg.norm(d) * np.linalg.norm(g):
+                    step = d
+                    break
+            except RuntimeError:        # singular factor
+                pass
+            mu = max(4 * mu, 1e-8)
+            reg_count += 1
+        if step is None:
+            raise SolveError(f"{label}: no descent direction found (|g| = {gn:.3e})")
+        step = capped(step)
+        unregularized = mu == 0
+        t, slope = 1.0, float(step @ g)
+        roundoff = 1e-13 * max(1.0, abs(E))
+        while True:
+            En, gn_ = grad(y + t * step)
+            if En <= E + 1e-4 * t * slope:
+                break
+            # near the minimum the energy stops resolving progress: judge by the gradient then
+            if abs(En - E) <= roundoff and np.abs(gn_).max() < gn:
+                break
+            t *= 0.5
+            if t < 1e-10:
+                break
+        if t < 1e-10:
+            if gn < 100 * tol:
+                return y, NewtonInfo(it, E, gn, True, reg_count)
+            if mu == 0:
+                mu = 1e-6
+                continue
+            raise SolveError(f"{label}: line search failed (|g| = {gn:.3e})")
+        y, E, g, H = y + t * step, En, gn_, None
+        lu = fac if (unregularized and t == 1.0) else None
         mu = mu * 0.1 if mu > 1e-8 else 0.0
     gn = float(np.abs(g).max())
     return y, NewtonInfo(max_iter, E, gn, gn < tol, reg_count)

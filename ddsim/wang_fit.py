@@ -4,18 +4,20 @@ with a linearized posterior and a report of which entries the data determine (no
 
 Two stages, as the data separate: the membrane table (C_uu, C_uv, C_vv, C_ss on the (eps_max, phi)
 grid) from every non-bending experiment, then the bending curves (one per fold-line angle) from the
-drapes. Per stage, IPOPT (ddsim.fit.optimize) over the log entries with the adjoint gradient and the
-Gauss-Newton Hessian of ddsim.fit.Problem - exact, since the energy is linear in the entries - plus
-two kinds of extra residual rows:
+drapes. Per stage, coarse to fine, damped Gauss-Newton (`gauss_newton`; or IPOPT, ddsim.fit.optimize)
+over the log entries with the adjoint Jacobian of ddsim.fit.Problem - J^T J is the exact Gauss-Newton
+Hessian, since the energy is linear in the entries - plus two kinds of extra residual rows:
 - a weak smoothness prior (notes ch. 4-5: gamma |L p|^2): neighbouring grid entries (in strain and
   in angle) differ by N(0, PRIOR_SD^2) in log, and every entry lies within N(log start, RIDGE_SD^2);
   it fills the entries no test reaches and makes the posterior proper;
 - stability: the membrane tangent is linear in the table (wang.stability), and the smallest
   eigenvalue over tension states up to `stability_strain` is kept >= 0 by a penalty, so that the fit
   never returns a table whose energy has no stable equilibria.
-The posterior (ddsim.posterior's linearized likelihood, tension noise marginalized, cord biases)
-gets the same prior; each entry's posterior width against its prior width says how much the data
-determined it, and the Fisher information's eigen-directions which combinations they determine.
+The posterior is the Gaussian of the model linearized at the fit (`gaussian_posterior`: tension noise
+marginalized, cord biases, the same prior rows), with the residual RMS as noise and a per-test
+cluster-robust sandwich covariance for model discrepancy; each entry's posterior width against its
+prior width says how much the data determined it, and the information's eigen-directions which
+combinations they determine.
 """
 from __future__ import annotations
 
@@ -175,6 +177,51 @@ def subsample(e, n):
                    frame_ids=None if e.frame_ids is None else e.frame_ids[idx])
 
 
+def gauss_newton(p, max_iter=30, budget=40, max_step=1.0, tol=1e-5):
+    """Levenberg-Marquardt on the stacked residuals (data, prior, stability) of WangProblem p, in the
+    log entries, inside ddsim.fit's box: one simulation with its adjoint Jacobian per trial (the
+    energy is linear in the entries, so J^T J is the exact Gauss-Newton Hessian). IPOPT's line search
+    on this objective spent most of its simulations on rejected trial points (and hit its wall time);
+    a damped Gauss-Newton step accepted or rejected whole converges in a few steps per level."""
+    from ddsim.fit import _bounds
+    from ddsim.solve import SolveError
+    q = p.pack()
+    lb, ub = _bounds(p, q, np.log(20.0))
+    r, J = p.evaluate(q, True)
+    cost, used, lam, status, it = float(r @ r), 1, 1e-3, "max_iter", 0
+    for it in range(1, max_iter + 1):
+        if used >= budget:
+            status = "budget"
+            break
+        A, g = J.T @ J, J.T @ r
+        D = np.diag(np.diag(A)) + 1e-12 * np.trace(A) / len(A) * np.eye(len(A))
+        d = -np.linalg.solve(A + lam * D, g)
+        d *= min(1.0, max_step / max(np.abs(d).max(), 1e-300))
+        qn = np.clip(q + d, lb, ub)
+        used += 1
+        try:
+            rn, Jn = p.evaluate(qn, True)
+            cn = float(rn @ rn)
+        except SolveError:
+            cn = np.inf
+        if cn < cost:
+            done = (cost - cn) < tol * cost or np.abs(qn - q).max() < 1e-4
+            q, r, J, cost = qn, rn, Jn, cn
+            lam = max(lam / 3.0, 1e-9)
+            if done:
+                status = "converged"
+                break
+        else:
+            lam *= 10.0
+            if lam > 1e8:
+                status = "stalled"
+                break
+    p.values = p.unpack(q)
+    p.evaluate(q, False)                       # leave the cache at the accepted point
+    log(f"    gauss-newton {status}: {it} steps, {used + 1} simulations, cost {cost:.6g}")
+    return q, cost, {"status": status, "iterations": it}
+
+
 # frames per experiment at each level of the coarse-to-fine fit (the last level uses them all): the
 # low-dimensional levels only need to bring the next one close, at a fraction of the cost
 LEVEL_FRAMES = (6, 12)
@@ -188,7 +235,13 @@ def fit_wang(bundles, cfg, curves=None, progress=True):
     values = {k: np.asarray(v, float) for k, v in start.items()}
     divisions = int(cfg.get("divisions", 10))
     factory = lambda mesh, warp: W.build_wang(mesh, warp, curves, values)  # noqa: E731
-    exps = [build_experiment(b, factory, divisions, _frame_step(cfg, bundles)) for b in bundles
+    # the grid conforms to the small clips (a vertex at each clip's centre: a coarse grid would move
+    # their loads by up to half a cell)
+    # and the bending tests get a finer grid (default twice as fine): a drape's curvature varies over
+    # the first few cm of overhang, where a cell of the membrane grid would be one hinge
+    bend_div = int(cfg.get("bend_divisions", 2 * divisions))
+    exps = [build_experiment(b, factory, bend_div if b.experiment.get("type") in BENDING_TYPES else divisions,
+                             _frame_step(cfg, bundles), conform_round=True) for b in bundles
             if b.experiment.get("role", "fit") == "fit"]
     states = W.stability_states(float(cfg.get("stability_strain", 0.1)))
     cache, stages, problems = {}, [], {}
@@ -219,8 +272,11 @@ def fit_wang(bundles, cfg, curves=None, progress=True):
             factor = scale_search(p)[0] if prev is None else 1.0
             # later levels start at the previous optimum: one box about it is enough (a coupling going
             # to its physical floor would otherwise re-centre the box again and again)
-            q, cost, st = optimize(p, int(cfg.get("max_iter", 40)), recentre=3 if prev is None else 1,
-                                   budget=int(cfg.get("budget", 40)))
+            if cfg.get("wang_optimizer", "gauss-newton") == "ipopt":    # (fit.optimizer is the Miguel fits')
+                q, cost, st = optimize(p, int(cfg.get("max_iter", 40)), recentre=3 if prev is None else 1,
+                                       budget=int(cfg.get("budget", 40)), wall_time=float(cfg.get("wall_time_s", 600.0)))
+            else:
+                q, cost, st = gauss_newton(p, int(cfg.get("max_iter", 40)), int(cfg.get("budget", 40)))
             values = p.values
             if last:
                 p.evaluate(p.pack(), jacobian=False)  # leave the cache at the fitted entries
@@ -236,7 +292,7 @@ def fit_wang(bundles, cfg, curves=None, progress=True):
                        "min_tangent_eigenvalue_N_m": float(lam)})
     params = parameters(cur, values)
     return ({"model": "wang", "parameters": params, "fit_seconds": time.time() - t0, "stages": stages,
-             "divisions": divisions}, exps, cache, problems)
+             "divisions": divisions, "meta": {"bend_divisions": bend_div}}, exps, cache, problems)
 
 
 def parameters(curves, values):
@@ -295,67 +351,114 @@ def probe_rows(curves, probe, strain, divisions=12, size=0.05, rel=1e-4):
 
 # --- posterior with the prior, identifiability ------------------------------------------------
 
-def _posterior_class():
-    from ddsim.posterior import LinearPosterior
+def gaussian_posterior(frames, n_exp, nq, force_rel, offset_sd, extra, sigma, at_step=False):
+    """Linearized posterior N(mean, cov) over theta = (log entries + translations (nq), cord biases):
+    the likelihood of ddsim.posterior (r_f + G_f d + U_f b, tension noise marginalized: covariance
+    sigma_e^2 I + W_f W_f^T) times the prior and stability rows `extra` = (r, J) of the fit's
+    objective; the exact posterior of the linearized model (no sampling needed).
 
-    class PriorPosterior(LinearPosterior):
-        """ddsim.posterior's linearized likelihood times the Gaussian prior rows A q - b."""
-        def __init__(self, frames, n_exp, q_fit, bounds, force_rel, offset_sd, A, b):
-            super().__init__(frames, n_exp, q_fit, bounds, force_rel, offset_sd)
-            self.A, self.b, self.na = A, b, A.shape[1]
-
-        def __call__(self, theta):
-            lp = super().__call__(theta)
-            if not np.isfinite(lp):
-                return lp
-            r = self.A @ theta[:self.na] - self.b
-            return lp - 0.5 * float(r @ r)
-
-        def start(self, rng, nwalkers, sigma0):
-            H = self.GG.sum(0) / np.mean(sigma0) ** 2
-            H[:self.na, :self.na] += self.A.T @ self.A
-            if self.nb:
-                H[self.nq:, self.nq:] += np.eye(self.nb) / self.offset_sd ** 2
-            sd = np.sqrt(np.clip(np.diag(np.linalg.pinv(H)), 1e-12, 1.0))
-            centre = np.concatenate([self.q_fit, np.log(sigma0), np.zeros(self.nb)])
-            scale = np.concatenate([sd[:self.nq], np.full(self.ne, 0.05), sd[self.nq:]])
-            return centre + 0.5 * scale * rng.standard_normal((nwalkers, self.ndim))
-    return PriorPosterior
-
-
-def identifiability(frames, sigma, exp_of, A, nq, labels, samples_q):
-    """Per entry: linearized posterior and prior sd (log), the share of prior variance the data removed,
-    the sampled sd; and the Fisher information's eigen-directions (data only)."""
-    F = np.zeros((nq, nq))
+    Model discrepancy: sigma_e is the residual RMS of experiment e (not the stated noise), and the
+    covariance is the cluster-robust sandwich H^-1 (sum_f s_f s_f^T + P) H^-1 (clusters = tests, s_f the
+    score of test f at the mean): the residual of a model that misses a deformation is correlated
+    over a test's markers, which an i.i.d. error model counts as hundreds of independent
+    observations. Returns a dict with mean step, cov (sandwich), cov_model (H^-1), F (data
+    information, q block) and the per-test scores. The sandwich's scores are taken at the fit, or at
+    the linearized posterior mean (`at_step`)."""
+    re, Je = extra
+    ncord = frames[0]["U"].shape[1] if frames else 0
+    nb = ncord if offset_sd > 0 else 0
+    ntot = frames[0]["G"].shape[1] if frames else nq
+    p = ntot + nb
+    H = np.zeros((p, p))
+    g = np.zeros(p)
+    Fs, ss = [], []
     for fr in frames:
-        G = fr["G"][:, :nq] / sigma[exp_of[fr["exp"]]]
-        F += G.T @ G
-    P = A.T @ A
-    post = np.linalg.inv(F + P)
-    prior = np.linalg.inv(P)
-    sd_post, sd_prior = np.sqrt(np.diag(post)), np.sqrt(np.diag(prior))
-    sd_chain = samples_q.std(0)
+        s2 = sigma[fr["exp"]] ** 2
+        Gx = np.hstack([fr["G"], fr["U"][:, :nb]])
+        Wf = fr["U"] * (force_rel * fr["T"])[None, :]
+        M = s2 * np.eye(Wf.shape[1]) + Wf.T @ Wf
+
+        def sinv(X):                                 # (sigma^2 I + W W^T)^-1 X by Woodbury
+            return (X - Wf @ np.linalg.solve(M, Wf.T @ X)) / s2
+        SG = sinv(Gx)
+        F = Gx.T @ SG
+        sc = SG.T @ fr["r"]
+        Fs.append(F)
+        ss.append(sc)
+        H += F
+        g += sc
+    P = np.zeros((p, p))
+    P[:nq, :nq] = Je[:, :nq].T @ Je[:, :nq]
+    g[:nq] += Je[:, :nq].T @ re
+    if ntot > nq:                                    # translations: a weak prior of 10 mm
+        P[nq:ntot, nq:ntot] = np.eye(ntot - nq) / 0.01 ** 2
+    if nb:
+        P[ntot:, ntot:] = np.eye(nb) / offset_sd ** 2
+    H += P
+    Hi = np.linalg.inv(H)
+    step = -Hi @ g
+    G = len(frames)
+    meat = P.copy()
+    for F, sc in zip(Fs, ss):
+        s1 = sc + F @ step if at_step else sc         # the test's score at the centre
+        meat += np.outer(s1, s1) * (G / max(G - 1, 1))
+    cov = Hi @ meat @ Hi
+    cov = 0.5 * (cov + cov.T)
+    Fq = sum(F[:nq, :nq] for F in Fs) if Fs else np.zeros((nq, nq))
+    return {"step": step, "cov": cov, "cov_model": Hi, "F": Fq, "P": P, "nb": nb, "ntot": ntot}
+
+
+def identifiability(post, nq, labels, q_mean):
+    """Per entry: posterior sd (log; sandwich and model-based), prior sd, the share of the prior
+    variance the data removed, `determined`; and the eigen-directions of the data's information,
+    each with its posterior sd (the combinations of entries the tests determine)."""
+    C, Cm, F = post["cov"][:nq, :nq], post["cov_model"][:nq, :nq], post["F"]
+    prior = np.linalg.pinv(post["P"][:nq, :nq])      # the prior / stability rows alone
+    sd, sdm, sdp = np.sqrt(np.diag(C)), np.sqrt(np.diag(Cm)), np.sqrt(np.abs(np.diag(prior)))
     w, V = np.linalg.eigh(F)
-    order = np.argsort(w)[::-1]
     dirs = []
-    for k in order[:min(8, nq)]:
+    for k in np.argsort(w)[::-1][:min(12, nq)]:
         v = V[:, k]
         top = np.argsort(np.abs(v))[::-1][:3]
-        dirs.append({"eigenvalue": float(w[k]), "sd_log": float(1 / np.sqrt(max(w[k], 1e-300))),
+        dirs.append({"eigenvalue": float(w[k]), "sd_log": float(np.sqrt(max(v @ C @ v, 0.0))),
+                     "sd_log_data_only": float(1 / np.sqrt(max(w[k], 1e-300))),
                      "entries": {labels[i]: float(v[i]) for i in top}})
     entries = {}
+    z = 1.6448536269514722                          # 90 % two-sided
     for i, lab in enumerate(labels):
-        entries[lab] = {"sd_log_linear": float(sd_post[i]), "sd_log_prior": float(sd_prior[i]),
-                        "data_share": float(1 - post[i, i] / prior[i, i]), "sd_log_samples": float(sd_chain[i]),
-                        "determined": bool(sd_chain[i] <= DETERMINED_SD and sd_post[i] <= DETERMINED_SD)}
+        entries[lab] = {"sd_log": float(sd[i]), "sd_log_model": float(sdm[i]), "sd_log_prior": float(sdp[i]),
+                        "inflation": float(sd[i] / max(sdm[i], 1e-300)),
+                        "data_share": float(max(0.0, 1 - sd[i] ** 2 / max(sdp[i] ** 2, 1e-300))),
+                        "determined": bool(sd[i] <= DETERMINED_SD),
+                        "value": float(np.exp(q_mean[i])),
+                        "ci90": [float(np.exp(q_mean[i] - z * sd[i])), float(np.exp(q_mean[i] + z * sd[i]))]}
     return entries, dirs
+
+
+def discretization_shift(p, bundles, cfg, divisions, factor=1.5):
+    """The shift (log entries) of the fit from refining the fitting grid: one Gauss-Newton step of
+    the same objective on a grid `factor` times finer, from the fit, extrapolated as the O(h^2) error
+    of linear triangles (Richardson: shift / (1 - factor^-2)). A bias common to every test, which
+    neither the residual RMS nor the per-test sandwich sees; the posterior adds it as a systematic
+    term (its outer product) to the covariance."""
+    from ddsim.fit import _frame_step
+    by_name = {b.experiment["name"]: b for b in bundles}
+    curves, values = dict(p.curves), dict(p.values)
+    factory = lambda mesh, warp: W.build_wang(mesh, warp, curves, values)  # noqa: E731
+    fine = [build_experiment(by_name[e.name], factory, int(round(factor * divisions[e.name])),
+                             _frame_step(cfg, bundles), conform_round=True) for e in p.experiments]
+    pf = WangProblem(fine, curves, values, p.free, {}, prior=p.prior, states=p.states)
+    r, J = pf.evaluate(p.pack(), True)
+    A = J.T @ J
+    d = -np.linalg.solve(A + 1e-12 * np.trace(A) / len(A) * np.eye(len(A)), J.T @ r)
+    return d / (1.0 - factor ** -2)
 
 
 def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
     """`ddsim fit --model wang`: fit, posterior, identifiability, fit json, posterior npz, plots."""
     from ddsim.cloth.errors import experiment_errors
     from ddsim.io import read_bundle, write_fit, write_posterior
-    from ddsim.posterior import linearize, sample
+    from ddsim.posterior import linearize
 
     if model_name != "wang":
         raise ValueError(f"ddsim.wang_fit fits the wang model, not {model_name!r}")
@@ -367,38 +470,63 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
     curves, values = curves_from_fit(result)
     t_post = time.time()
     pc = cfg.get("posterior", {})
+    n_samples = int(pc.get("samples", 4000))
     noise = {k: max(float(b.noise.get(k, 0.0)) for b in fitb) for k in ("position_m", "force_rel", "force_offset_N")}
-    Post = _posterior_class()
-    chains, logps, names, slices, ident, col, accs = [], [], [], {}, {}, 0, []
+    rng = np.random.default_rng(int(cfg.get("seed", 0)))
+    chains, names, slices, ident, col, ratios = [], [], {}, {}, 0, {}
     for si, (stage, p) in enumerate(problems.items()):
         p.values = values
+        log(f"linearizing the {stage} stage ({sum(e.n_frames for e in p.experiments)} tests)")
         frames, cords, shifted = linearize(p)
         nq = len(p.pack())
-        A, b = p.prior
-        q_fit = np.concatenate([p.pack(), np.zeros(3 * len(shifted))])
-        from ddsim.fit import _bounds
-        lb, ub = _bounds(p, p.pack(), np.log(20.0))
-        lb = np.concatenate([lb, np.full(3 * len(shifted), -0.01)])
-        ub = np.concatenate([ub, np.full(3 * len(shifted), 0.01)])
+        q0 = p.pack()
         sel = p.experiments
-        sig0 = np.array([max(float(np.sqrt(np.mean(np.concatenate([fr["r"] for fr in frames if fr["exp"] == ei]) ** 2))), 1e-7)
-                         for ei in range(len(sel))])
-        post = Post(frames, len(sel), q_fit, (lb, ub), noise["force_rel"], noise["force_offset_N"], A, b)
-        log(f"sampling the {stage} posterior ({post.ndim} parameters)")
-        chain, lp, acc = sample(post, sig0, int(cfg.get("seed", 0)) + si, pc.get("walkers", 32),
-                                pc.get("steps", 1200), pc.get("burn", 400))
+        sig = np.array([max(float(np.sqrt(np.mean(np.concatenate([fr["r"] for fr in frames if fr["exp"] == ei]) ** 2))), 1e-7)
+                        for ei in range(len(sel))])
+        for e, sg in zip(sel, sig):
+            ratios[e.name] = float(sg / max(e.noise.get("position_m", 0.0), 1e-12))
+        linear = pc.get("centre", "fit") == "linear"
+        post = gaussian_posterior(frames, len(sel), nq, noise["force_rel"], noise["force_offset_N"],
+                                  p.extra(q0, True), sig, at_step=linear)
+        if pc.get("discretization_check", True):
+            divs = {e.name: (result["meta"]["bend_divisions"] if e.type in BENDING_TYPES else result["divisions"])
+                    for e in sel}
+            bias = discretization_shift(p, fitb, cfg, divs)
+            post["cov"][:nq, :nq] += np.outer(bias, bias)
+            post["discretization_log"] = bias
+            log(f"  {stage}: grid refinement shifts the entries by up to {np.abs(bias).max():.3f} (log, extrapolated)")
+        step = post["step"]
+        big = float(np.abs(step[:nq]).max())
+        # Centre: the fit (default), a converged minimum of the penalized least squares. The linearized
+        # posterior's own mean differs from it by one Gauss-Newton step of the posterior's objective
+        # (tension noise weighting, cord biases): on the full protocol up to 0.65 in log for entries
+        # with sd 0.1-0.3, too far for the linearization, and it moved determined entries away from
+        # the truth (C_vv(0.18, 45 deg) of denim -4 % -> -16 %). The step is reported (in sd units).
+        nsd = float(np.max(np.abs(step[:nq]) / np.sqrt(np.diag(post["cov"])[:nq])))
+        if nsd > 2:
+            log(f"  {stage}: the linearized posterior mean is {big:.2f} (log), {nsd:.1f} sd, from the fit")
+        theta = np.concatenate([q0, np.zeros(post["ntot"] - nq), np.zeros(post["nb"])])
+        if linear:
+            theta = theta + step
+        L = np.linalg.cholesky(post["cov"] + 1e-14 * np.eye(len(theta)))
+        draws = theta + rng.standard_normal((n_samples, len(theta))) @ L.T
+        # the chain's layout as ddsim.posterior's: (q, translations), log sigma per experiment, biases
+        chain = np.hstack([draws[:, :post["ntot"]], np.tile(np.log(sig), (n_samples, 1)), draws[:, post["ntot"]:]])
         chains.append(chain)
-        logps.append(lp)
-        accs.append(acc)
         labels = entry_labels(curves, p.free)
-        ent, dirs = identifiability(frames, sig0, list(range(len(sel))), A, nq, labels, chain[:, :nq])
+        ent, dirs = identifiability(post, nq, labels, theta[:nq])
         for lab, i in zip(labels, range(nq)):
-            v = np.exp(chain[:, i])
-            ent[lab].update({"value": float(np.median(v)), "fit": float(np.exp(q_fit[i])),
-                             "ci90": [float(np.percentile(v, 5)), float(np.percentile(v, 95))]})
+            ent[lab]["fit"] = float(np.exp(q0[i]))
+            if "discretization_log" in post:
+                ent[lab]["discretization_log"] = float(post["discretization_log"][i])
         nd = sum(e["determined"] for e in ent.values())
-        log(f"  {stage}: {nd} of {nq} entries determined to {DETERMINED_SD:.0%} (acceptance {acc:.2f})")
-        ident[stage] = {"entries": ent, "fisher_directions": dirs, "determined": nd, "of": nq}
+        infl = np.median([e["inflation"] for e in ent.values()])
+        log(f"  {stage}: {nd} of {nq} entries determined to {DETERMINED_SD:.0%} (residual / noise "
+            f"{', '.join(f'{r:.2f}' for r in sig / max(noise['position_m'], 1e-12))}; sandwich inflation {infl:.2f}, "
+            f"mean step {big:.3f})")
+        ident[stage] = {"entries": ent, "fisher_directions": dirs, "determined": nd, "of": nq,
+                        "posterior_step_log": big, "posterior_step_sd": nsd, "centre": "linear" if linear else "fit",
+                        "residual_sigma_m": {e.name: float(s) for e, s in zip(sel, sig)}}
         i = 0
         for c in p.free:
             slices[c] = slice(col + i, col + i + curves[c].n)
@@ -406,10 +534,9 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
         col += chain.shape[1]
         names += ([f"log_{lab}" for lab in labels] + [f"offset_{m}_{a}" for m in shifted for a in "xyz"]
                   + [f"log_sigma_{stage}_{e.name}" for e in sel]
-                  + [f"bias_{sel[ei].name}_{k}_{c}" for ei, k, c in cords][:post.nb])
-    n = min(len(c) for c in chains) if chains else 0
-    chain = np.hstack([c[:n] for c in chains]) if chains else np.zeros((1, 1))
-    logp = np.sum([lp[:n] for lp in logps], axis=0) if chains else np.zeros(1)
+                  + [f"bias_{sel[ei].name}_{k}_{c}" for ei, k, c in cords][:post["nb"]])
+    chain = np.hstack(chains) if chains else np.zeros((1, 1))
+    logp = np.zeros(len(chain))
     if not names:
         names = ["none"]
     result["reference"], bands = references(curves, values, chain, slices, exps, cache)
@@ -420,9 +547,11 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
         errors[e.name] = err
     result.update({"specimen": fitb[0].specimen["name"], "errors": errors, "noise": noise,
                    "identifiability": ident,
-                   "posterior": {"method": "emcee on the forward model linearized at the fit, with the smoothness prior",
-                                 "blocks": "one per stage (membrane, bend)", "acceptance": float(np.mean(accs)) if accs else 0.0,
-                                 "samples": int(len(chain)), "seconds": time.time() - t_post}})
+                   "posterior": {"method": "Gaussian posterior of the forward model linearized at the fit, with the "
+                                           "smoothness prior and stability rows; residual-RMS noise per experiment and "
+                                           "a cluster-robust (per test) sandwich covariance for model discrepancy",
+                                 "blocks": "one per stage (membrane, bend)", "samples": int(len(chain)),
+                                 "noise_ratio": ratios, "seconds": time.time() - t_post}})
     result["offsets_m"] = {e.name: e.offset.tolist() for e in exps if e.translation_invariant}
     plot_tables(os.path.join(plots_dir, "wang_table.png"), curves, values, ident)
     if bands:
@@ -499,7 +628,7 @@ def plot_tables(path, curves, values, ident):
                 e = ent.get(lab)
                 if e is None:
                     continue
-                ax.text(j, i, f"±{100 * e['sd_log_samples']:.0f}%", ha="center", va="center", fontsize=7,
+                ax.text(j, i, f"±{100 * e['sd_log']:.0f}%", ha="center", va="center", fontsize=7,
                         color="w" if e["determined"] else "0.6")
         ax.set_xticks(range(J), [f"{np.degrees(a):g}" for a in g.angle], fontsize=7)
         ax.set_yticks(range(len(g.strain)), [f"{s:.3g}" for s in g.strain], fontsize=7)

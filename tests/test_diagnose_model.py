@@ -228,5 +228,5 @@ def test_untying_after_a_knot_keeps_curves_and_values_consistent(stretch_data):
     ev = evaluate(stretch_data, spec, stretch_data.masks(), jacobian=False)
     stiff = extend("strain_stiffening", spec, stretch_data, ev)
     aniso = extend("anisotropy", stiff, stretch_data, ev)
-    assert aniso.curves["stretch_weft"].n == len(aniso.values["stretch_weft"]) == 2
+    assert aniso.curves["stretch_weft"].n == len(aniso.values["stretch_weft"]) == 3      # 0, level/2, level
     assert evaluate(stretch_data, aniso, stretch_data.masks(), jacobian=True) is not None

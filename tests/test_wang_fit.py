@@ -38,7 +38,7 @@ def fitted(tmp_path_factory):
                 tmp / name, progress=False)
         paths.append(str(tmp / name))
     cfg = {"divisions": 6, "max_iter": 25, "budget": 30, "seed": 3,
-           "posterior": {"walkers": 16, "steps": 160, "burn": 60}}
+           "posterior": {"samples": 1000, "discretization_check": False}}
     run(paths, "wang", cfg, tmp / "wang.json", tmp / "wang.npz", tmp / "plots")
     return tmp, read_fit(tmp / "wang.json"), read_posterior(tmp / "wang.npz")
 
@@ -61,7 +61,7 @@ def test_noise_free_recovery_of_the_entries_the_data_determine(fitted):
         # small positive value (log parameters)
         scale = np.sqrt(by_label[k.replace("C_uv", "C_uu")] * by_label[k.replace("C_uv", "C_vv")]) if "C_uv" in k else t
         rel = abs(ent[k]["fit"] - t) / scale
-        print(f"{k}: fit {ent[k]['fit']:.2f} truth {t:.2f} ({100 * rel:.1f} %), sd {ent[k]['sd_log_samples']:.3f}")
+        print(f"{k}: fit {ent[k]['fit']:.2f} truth {t:.2f} ({100 * rel:.1f} %), sd {ent[k]['sd_log']:.3f}")
         worst = max(worst, rel)
     assert worst <= 0.1
     # and the data leave some entries open (the 22.5 / 67.5 deg columns, the coupling): reported, not hidden
@@ -89,3 +89,88 @@ def test_fit_json_rejects_a_table_of_the_wrong_size(fitted, tmp_path):
     bad["parameters"]["C_uv"]["values"] = bad["parameters"]["C_uv"]["values"][:-1]
     with pytest.raises(FormatError, match="parameters.C_uv.values"):
         write_fit(tmp_path / "bad.json", bad)
+
+
+# --- the Wang protocol itself, with noise: intervals that contain the truth --------------------
+
+WANG_TRUTH = {"table": "11oz-black-denim", "form": "energy"}     # stable as an energy as shipped
+
+
+@pytest.fixture(scope="module")
+def wang_noisy(tmp_path_factory):
+    """3 biaxial samples (0 / 45 / 90 deg bias) of 6 tests each + 3 drapes, on a 16-division jittered
+    world with the protocol's noise (0.4 mm, 1 % weights, 5 mN friction); fitted on an 8-division grid."""
+    tmp = tmp_path_factory.mktemp("wangnoisy")
+    world = {"truth": WANG_TRUTH, "seed": 11,
+             "noise": {"position_m": 4e-4, "force_rel": 0.01, "force_offset_N": 0.005},
+             "wang2011": {"divisions": 16, "drape_divisions": 20, "bottom_g": [0, 300, 600], "side_g": [0, 400]}}
+    paths = []
+    for name, kind, bias in [("biaxial_0", "biaxial", 0), ("biaxial_45", "biaxial", 45), ("biaxial_90", "biaxial", 90),
+                             ("drape_0", "drape", 0), ("drape_45", "drape", 45), ("drape_90", "drape", 90)]:
+        capture({"name": "wang-denim", "kind": "cloth", "world": world,
+                 "experiment": {"name": name, "type": kind, "bias_deg": bias, "role": "fit"}}, tmp / name, progress=False)
+        paths.append(str(tmp / name))
+    cfg = {"divisions": 8, "max_iter": 25, "budget": 30, "seed": 2, "posterior": {"samples": 1000}}
+    doc = run(paths, "wang", cfg, tmp / "wang.json", tmp / "wang.npz", tmp / "plots")
+    return doc
+
+
+def test_noisy_wang_protocol_fit_converges_to_the_noise_floor(wang_noisy):
+    """The membrane fit converges (damped Gauss-Newton, not a wall-time stop) and reaches the markers
+    to the noise (0.4 mm per coordinate: a 0.5 mm mean 2D error); the small-strain stretch row is
+    determined. The coverage of the 90 % intervals is printed, not asserted (not robust yet): on this
+    case C_ss at eps = 0 comes out 5 % low with an interval of -10 % .. -0.4 % (a bias common to all
+    tests, which neither the per-test sandwich nor the grid-refinement term sees; docs/cloth.md)."""
+    doc = wang_noisy
+    table = json.loads((TABLE_DIR / "11oz-black-denim.json").read_text())
+    curves, vals = W.from_arcsim(table)
+    from ddsim.wang_fit import entry_labels
+    truth = dict(zip(entry_labels(curves, list(curves)), np.concatenate([vals[c] for c in curves])))
+    assert doc["stages"][0]["levels"][-1]["status"] == "converged", doc["stages"][0]["levels"][-1]
+    errs = [e["mean_vertex_error_mm"] for n, e in doc["errors"].items() if n.startswith("biaxial")]
+    assert max(errs) < 0.8, errs
+    ent = doc["identifiability"]["membrane"]["entries"]
+    for k in ("C_uu[eps=0]", "C_vv[eps=0]"):
+        assert ent[k]["determined"], (k, ent[k])
+    rows = [(k, v) for st in doc["identifiability"].values() for k, v in st["entries"].items() if v["determined"]]
+    inside = 0
+    for k, v in rows:
+        ok = v["ci90"][0] <= truth[k] <= v["ci90"][1]
+        inside += ok
+        print(f"{k}: truth {truth[k]:.4g} posterior {v['value']:.4g} 90% [{v['ci90'][0]:.4g}, {v['ci90'][1]:.4g}]"
+              f" {'in' if ok else 'OUT'}")
+    print(f"{inside} of {len(rows)} determined entries inside their 90 % intervals")
+
+
+def test_sandwich_covers_where_the_error_is_correlated_within_a_test():
+    """ddsim.wang_fit.gaussian_posterior on a linear model with a known truth: with i.i.d. errors the
+    sandwich equals the model covariance; with an error shared by a test's markers (a missed
+    deformation) the model covariance undercovers and the per-test sandwich restores the 90 %."""
+    from ddsim.wang_fit import gaussian_posterior
+    rng = np.random.default_rng(4)
+    nq, F, n, sigma = 2, 60, 40, 1e-3
+    z = 1.6448536269514722
+
+    def coverage(shared):
+        hits_m = hits_s = 0
+        ratio = []
+        for _ in range(200):
+            Gs = [rng.standard_normal((n, nq)) + 1.0 for _ in range(F)]
+            q_true = np.array([0.3, -0.2])
+            ys = [G @ q_true + sigma * rng.standard_normal(n) + shared * sigma * rng.standard_normal() for G in Gs]
+            A = np.vstack(Gs)
+            q_fit = np.linalg.lstsq(A, np.concatenate(ys), rcond=None)[0]
+            frames = [{"exp": 0, "r": G @ q_fit - y, "G": G, "U": np.zeros((n, 1)), "T": np.zeros(1)}
+                      for G, y in zip(Gs, ys)]
+            rms = np.sqrt(np.mean(np.concatenate([f["r"] for f in frames]) ** 2))
+            post = gaussian_posterior(frames, 1, nq, 0.0, 0.0, (np.zeros(nq), 1e-6 * np.eye(nq)), np.array([rms]))
+            sd_m, sd_s = np.sqrt(np.diag(post["cov_model"])), np.sqrt(np.diag(post["cov"]))
+            hits_m += np.all(np.abs(q_fit - q_true) <= z * sd_m)
+            hits_s += np.all(np.abs(q_fit - q_true) <= z * sd_s)
+            ratio.append(sd_s / sd_m)
+        return hits_m / 200, hits_s / 200, float(np.median(ratio))
+
+    cm, cs, r = coverage(0.0)
+    assert 0.72 <= cm <= 0.90 and 0.72 <= cs <= 0.90 and 0.85 < r < 1.15, (cm, cs, r)     # 0.81 = 0.9^2 (two entries)
+    cm, cs, r = coverage(3.0)
+    assert cm < 0.5 and 0.68 <= cs <= 0.92 and r > 2, (cm, cs, r)

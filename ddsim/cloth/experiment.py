@@ -56,9 +56,11 @@ class Experiment:
         return np.where(self.weight[f][:, None] > 0, r, 0.0)
 
 
-def fitting_mesh(bundle, divisions: int) -> ClothMesh:
+def fitting_mesh(bundle, divisions: int, conform_round: bool = False) -> ClothMesh:
     """A grid over the bounding box of the bundle's rest mesh, `divisions` on the longer side, with
-    grid lines on the inner edges of the bar clips so that the clamped strip is the measured one."""
+    grid lines on the inner edges of the bar clips so that the clamped strip is the measured one, and
+    (`conform_round`) through the centres of the round clips, so that a small clip's load acts at its
+    measured place and not at the nearest vertex of a coarse grid (up to half a cell away)."""
     lo, hi = bundle.rest_uv.min(0), bundle.rest_uv.max(0)
     size = hi - lo
     n = np.maximum(2, np.round(divisions * size / size.max()).astype(int))
@@ -70,6 +72,14 @@ def fitting_mesh(bundle, divisions: int) -> ClothMesh:
         ext = np.ptp(uv, axis=0)
         a = int(np.argmin(ext / size))            # the clip's depth direction (across its edge)
         req[a].append(_clip_edge(bundle, c, a, uv[:, a].mean() < 0.5 * (lo[a] + hi[a])))
+    if conform_round:
+        ctr = np.array([bundle.rest_uv[c.vertices].mean(0) for c in bundle.clips if c.shape == "round"]).reshape(-1, 2)
+        for k in (0, 1):
+            # clips in a row (a jittered world mesh puts their centres a little apart) share one line
+            h = size[k] / n[k]
+            x = np.sort(ctr[:, k])
+            groups = np.split(x, np.flatnonzero(np.diff(x) > 0.25 * h) + 1) if x.size else []
+            req[k].extend(float(g.mean()) for g in groups)
     lines = [conforming_lines(lo[k], hi[k], int(n[k]), req[k]) for k in (0, 1)]
     return grid_mesh(0, 0, 0, 0, us=lines[0], vs=lines[1])
 
@@ -92,11 +102,11 @@ def _clip_edge(bundle, clip, a, near):
     return float(0.5 * (bundle.rest_uv[border, a].mean() + deepest))
 
 
-def _clip_vertices(mesh, bundle, clip, spacing):
+def _clip_vertices(mesh, bundle, clip, spacing, conformed=False):
     """Fitting-mesh vertices inside the clamped region of a bundle clip."""
     uv = bundle.rest_uv[clip.vertices]
     if clip.shape == "round":
-        tol = 0.5 * spacing
+        tol = 1e-3 * spacing if conformed else 0.5 * spacing   # conformed: a vertex sits at the centre
         c = uv.mean(0)
         r = np.linalg.norm(uv - c, axis=1).max() + tol
         inside = np.linalg.norm(mesh.uv - c, axis=1) <= r
@@ -173,9 +183,10 @@ def static_pose(poses, position_noise):
     return np.repeat(mean[None], len(poses), axis=0)
 
 
-def build_experiment(bundle, model_factory, divisions: int, frame_step: int = 1) -> Experiment:
+def build_experiment(bundle, model_factory, divisions: int, frame_step: int = 1,
+                     conform_round: bool = False) -> Experiment:
     """Map a bundle onto a fitting mesh; model_factory(mesh, warp_angle) builds the cloth model."""
-    mesh = fitting_mesh(bundle, divisions)
+    mesh = fitting_mesh(bundle, divisions, conform_round)
     spacing = float(np.max(np.ptp(mesh.uv, axis=0)) / (max(mesh.shape) - 1))
     bmesh = ClothMesh(bundle.rest_uv, bundle.triangles)
     tri, w = locate(bmesh, mesh.uv)
@@ -190,7 +201,7 @@ def build_experiment(bundle, model_factory, divisions: int, frame_step: int = 1)
             on_bar[k] = _frame_bar_vertices(mesh, rest_xyz, fspec[1], i, spacing)
     clips, taken = [], np.zeros(mesh.n_vertices, bool)
     for k, c in enumerate(bundle.clips):
-        ids = _clip_vertices(mesh, bundle, c, spacing)
+        ids = _clip_vertices(mesh, bundle, c, spacing, conform_round)
         if k in on_bar:               # its clamp line, and the strip it holds, but not another bar's line
             others = np.concatenate([v for j, v in on_bar.items() if j != k])
             ids = np.setdiff1d(np.union1d(on_bar[k], ids), others)

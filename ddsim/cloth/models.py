@@ -64,13 +64,15 @@ class ClothModel:
     def n_dof(self) -> int:
         return 3 * self.mesh.n_vertices
 
-    def _groups(self, x):
-        """Evaluate every term once: yields (term, eps, grad, hess) with the element measures cached."""
+    def _groups(self, x, hessian=True):
+        """Evaluate every term once: yields (term, eps, grad, hess) with the element measures cached
+        (hess None when not asked for and the measure can skip it)."""
         cache = {}
         for t in self.terms:
             key = id(t.measure)
             if key not in cache:
-                cache[key] = t.measure(x)
+                lazy = not hessian and getattr(t.measure, "lazy_hessian", False)
+                cache[key] = t.measure(x, hessian=False) if lazy else t.measure(x)
             eps, g, h = cache[key]
             yield t, eps - t.rest, g, h
 
@@ -83,54 +85,109 @@ class ClothModel:
         r, c, dof = self._pattern[key]
         return r, c, dof
 
+    def _csr_pattern(self, groups):
+        """The CSR structure of the Hessian summed over element groups (built once per group set):
+        (indptr, indices, slot, nnz), slot the CSR position of every local Hessian entry in the
+        order of the groups' (n, 3k, 3k) blocks. Built from the vertex-pair pattern (3x3 blocks),
+        whose rows are sorted, so no sort over the dof entries is needed."""
+        key = ("csr",) + tuple(id(e) for e in groups)
+        if key not in self._pattern:
+            V = self.mesh.n_vertices
+            pairs = [(e[:, :, None].astype(np.int64) * V + e[:, None, :]).ravel() for e in groups]
+            uniq, inv = np.unique(np.concatenate(pairs), return_inverse=True)
+            a, b = uniq // V, uniq % V
+            deg = np.bincount(a, minlength=V)
+            off = np.concatenate([[0], np.cumsum(deg)])            # first pair of each row vertex
+            # rows 3a+i hold 3 deg[a] entries: columns 3b + j of a's neighbours b in order
+            indptr = np.concatenate([[0], np.cumsum(np.repeat(3 * deg, 3))]).astype(np.int64)
+            # expand the pair order (a, b) -> row-major dof order (a, i, b, j)
+            rank = np.arange(len(uniq)) - off[a]
+            i3, j3 = np.arange(3)[:, None], np.arange(3)[None, :]
+            pos = 9 * off[a][:, None, None] + 3 * i3 * deg[a][:, None, None] + 3 * rank[:, None, None] + j3
+            cols = np.empty(len(uniq) * 9, np.int64)
+            cols[pos.ravel()] = np.broadcast_to(3 * b[:, None, None] + j3, pos.shape).ravel()
+            slots, start = [], 0
+            for e, p in zip(groups, pairs):
+                k = e.shape[1]
+                q = inv[start:start + len(p)].reshape(len(e), k, 1, k, 1)
+                start += len(p)
+                va = e[:, :, None, None, None]
+                s = (9 * off[va] + 3 * np.arange(3)[None, None, :, None, None] * deg[va]
+                     + 3 * (q - off[va]) + np.arange(3)[None, None, None, None, :])
+                slots.append(s.reshape(-1))
+            slot = np.concatenate(slots)
+            nnz = 9 * len(uniq)
+            itype = np.int32 if nnz < 2 ** 31 else np.int64
+            self._pattern[key] = (indptr.astype(itype), cols.astype(itype), slot.astype(itype), nnz)
+        return self._pattern[key]
+
     def energy(self, x, values=None, hessian=True):
         """Internal energy, gradient (3V,) and sparse Hessian (3V, 3V) at positions x (V, 3)."""
         values = self.values if values is None else values
-        E, grad = 0.0, np.zeros(self.n_dof)
-        acc = {}
-        for t, eps, g, h in self._groups(x):
+        E = 0.0
+        # sum the stresses of terms sharing a measure first: one outer product per measure
+        per = {}
+        for t, eps, g, h in self._groups(x, hessian):
             psi, d1, d2 = self.curves[t.curve].basis(eps)
             c = np.asarray(values[t.curve])
             w = t.weight
             E += float(w @ (psi @ c))
-            s1, s2 = w * (d1 @ c), w * (d2 @ c)
-            gl = s1[:, None] * g
-            key = id(t.elems)
-            if key not in acc:
-                acc[key] = [t.elems, np.zeros_like(g), np.zeros(h.shape) if hessian else None]
-            acc[key][1] += gl
+            key = (id(t.elems), id(g))
+            if key not in per:
+                per[key] = [t.elems, g, h, 0.0, 0.0]
+            per[key][3] = per[key][3] + w * (d1 @ c)
             if hessian:
-                acc[key][2] += s2[:, None, None] * np.einsum("ni,nj->nij", g, g) + s1[:, None, None] * h
-        rows, cols, data = [], [], []
-        for elems, gl, Hl in acc.values():
-            r, c, dof = self._scatter(elems, Hl)
-            np.add.at(grad, dof.ravel(), gl.ravel())
+                per[key][4] = per[key][4] + w * (d2 @ c)
+        acc = {}
+        for elems, g, h, s1, s2 in per.values():
+            a = acc.setdefault(id(elems), [elems, 0.0, [], [], []])
+            a[1] = a[1] + s1[:, None] * g
             if hessian:
-                rows.append(r), cols.append(c), data.append(Hl.ravel())
+                a[2].append(g), a[3].append(s2), a[4].append(s1[:, None, None] * h)
+        for a in acc.values():
+            if hessian:
+                # sum_m s2_m g_m g_m^T as one batched product (n, 3k, M) @ (n, M, 3k)
+                G = np.stack(a[2], axis=1)
+                Hl = np.matmul((G * np.stack(a[3], axis=1)[:, :, None]).transpose(0, 2, 1), G)
+                for hs in a[4]:
+                    Hl += hs
+                a[2] = Hl
+        grad = np.zeros(self.n_dof)
+        for elems, gl, *_ in acc.values():
+            grad += np.bincount(self._scatter(elems, None)[2].ravel(), weights=gl.ravel(), minlength=self.n_dof)
         if not hessian:
             return E, grad, None
-        H = sp.coo_matrix((np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))),
-                          shape=(self.n_dof, self.n_dof)).tocsr()
+        groups = [a[0] for a in acc.values()]
+        indptr, indices, slot, nnz = self._csr_pattern(groups)
+        data, start = np.zeros(nnz), 0
+        for a in acc.values():
+            m = a[2].size
+            data += np.bincount(slot[start:start + m], weights=a[2].ravel(), minlength=nnz)
+            start += m
+        H = sp.csr_matrix((data, indices, indptr), shape=(self.n_dof, self.n_dof))
+        H.has_sorted_indices = True
         return E, grad, H
 
     def basis_gradients(self, x, curves=None):
         """dg/dc: for each curve, the (3V, n_knots) derivative of the internal force gradient
         with respect to its control-point values (E is linear in them)."""
         out = {}
-        for t, eps, g, _ in self._groups(x):
+        for t, eps, g, _ in self._groups(x, hessian=False):
             if curves is not None and t.curve not in curves:
                 continue
             _, d1, _ = self.curves[t.curve].basis(eps)
-            M = out.setdefault(t.curve, np.zeros((self.n_dof, self.curves[t.curve].n)))
-            _, _, dof = self._scatter(t.elems, None)
-            contrib = (t.weight[:, None] * d1)[:, None, :] * g[:, :, None]   # (n, 3k, nk)
-            np.add.at(M, dof.ravel(), contrib.reshape(-1, contrib.shape[-1]))
+            nk = self.curves[t.curve].n
+            M = out.setdefault(t.curve, np.zeros((self.n_dof, nk)))
+            dof = self._scatter(t.elems, None)[2].ravel()
+            wd = t.weight[:, None] * d1
+            for j in range(nk):
+                M[:, j] += np.bincount(dof, weights=(wd[:, j:j + 1] * g).ravel(), minlength=self.n_dof)
         return out
 
     def basis_energies(self, x, curves=None):
         """E_j(x) per curve: the energy of each control point's basis (for probes)."""
         out = {}
-        for t, eps, _, _ in self._groups(x):
+        for t, eps, _, _ in self._groups(x, hessian=False):
             if curves is not None and t.curve not in curves:
                 continue
             psi, _, _ = self.curves[t.curve].basis(eps)
@@ -149,6 +206,24 @@ def _warp_frame(uv, warp_angle):
     return uv @ np.array([[c, -s], [s, c]])       # rotate by -warp_angle: warp -> u
 
 
+def _measure(fn, *args, constant_hessian=False):
+    """x -> fn(x, *args) as a Term measure that can skip its Hessian (hessian=False); a Hessian that
+    does not depend on x (Green strains are quadratic in x) is computed once and shared."""
+    held = []
+
+    def meas(x, hessian=True):
+        if not hessian:
+            return fn(x, *args, hessian=False)
+        if not constant_hessian:
+            return fn(x, *args)
+        if not held:
+            held.append(fn(x, *args)[2])
+        eps, g, _ = fn(x, *args, hessian=False)
+        return eps, g, held[0]
+    meas.lazy_hessian = True
+    return meas
+
+
 def _hinge_terms(mesh, uvw, areas):
     """Discrete shells (Grinspun et al. 2003; notes ch. 5): W = sum_e k (theta_e - theta_e0)^2 |e| / h_e,
     h_e a third of the mean height of the edge's triangles. The stiffness curve is a function of the
@@ -163,9 +238,13 @@ def _hinge_terms(mesh, uvw, areas):
     w = 2.0 * 3.0 * le2 / a01 * d ** 2
     beta = np.arctan2(e[:, 1], e[:, 0])
 
-    def meas(x):
+    def meas(x, hessian=True):
+        if not hessian:
+            th, g = geo.dihedral_angle(x, hinges)
+            return th / d, g / d[:, None], None
         th, g, h = geo.dihedral(x, hinges)
         return th / d, g / d[:, None], h / d[:, None, None]
+    meas.lazy_hessian = True
     return [Term("bend_warp", hinges, w * np.sin(beta) ** 2, meas),
             Term("bend_weft", hinges, w * np.cos(beta) ** 2, meas)]
 
@@ -185,12 +264,12 @@ def build_model(name: str, mesh: ClothMesh, warp_angle: float = 0.0, curves=None
     if name in ("stvk", "soft_constraints"):
         beta = geo.shape_coefficients(uvw, tris)
         if name == "stvk":
-            mu = lambda x: geo.green_diag(x, tris, beta, 0)  # noqa: E731
-            mv = lambda x: geo.green_diag(x, tris, beta, 1)  # noqa: E731
+            mu = _measure(geo.green_diag, tris, beta, 0, constant_hessian=True)
+            mv = _measure(geo.green_diag, tris, beta, 1, constant_hessian=True)
         else:
-            mu = lambda x: geo.column_stretch(x, tris, beta, 0)  # noqa: E731
-            mv = lambda x: geo.column_stretch(x, tris, beta, 1)  # noqa: E731
-        ms = lambda x: geo.green_shear(x, tris, beta)  # noqa: E731
+            mu = _measure(geo.column_stretch, tris, beta, 0)
+            mv = _measure(geo.column_stretch, tris, beta, 1)
+        ms = _measure(geo.green_shear, tris, beta, constant_hessian=True)
         terms += [Term("stretch_warp", tris, areas, mu), Term("stretch_weft", tris, areas, mv),
                   Term("shear", tris, areas, ms)]
         terms += _hinge_terms(mesh, uvw, areas)
@@ -223,7 +302,7 @@ def _spring_terms(mesh, warp_angle):
     def springs(a, b, share):
         pairs = np.column_stack([a.ravel(), b.ravel()])
         l0 = np.linalg.norm(uv[pairs[:, 1]] - uv[pairs[:, 0]], axis=1)
-        meas = lambda x: geo.spring_strain(x, pairs, l0)  # noqa: E731
+        meas = _measure(geo.spring_strain, pairs, l0)
         return pairs, share.ravel(), meas
 
     # each spring stands for the area of material it spans times the strip it carries

@@ -359,19 +359,35 @@ class Scene:
     def solve(self, bc: FrameBC, x0: np.ndarray, model=None, tol=1e-9, label=""):
         """Static equilibrium of one frame starting from positions x0."""
         off = self.offsets(bc)
+        last = {}
 
         def fun(y):
-            return self.reduced(y, bc, model, off)
+            out = self.reduced(y, bc, model, off)
+            last["y"], last["H"] = y, out[2]
+            return out
 
-        y, info = newton(fun, self.to_y(x0, bc), tol=tol, max_step=0.02, label=label)
+        def grad(y):
+            return self.reduced(y, bc, model, off, hessian=False)[:2]
+
+        y, info = newton(fun, self.to_y(x0, bc), tol=tol, max_step=0.02, label=label, grad=grad)
         if not info.converged:
             raise SolveError(f"{label}: Newton did not converge in {info.iterations} iterations "
                              f"(|g| = {info.grad_norm:.3e} N)")
         if self.frame is not None:
             self._set_theta(y[-1])
-        return self.to_x(y, bc, off), info
+        x = self.to_x(y, bc, off)
+        # Newton evaluated the reduced Hessian at its solution: keep it for the sensitivities there
+        self._solved = ((x.copy(), bc, model or self.model, float(y[-1]) if self.frame is not None else None,
+                         last["H"]) if last.get("y") is not None and np.array_equal(last["y"], y) else None)
+        return x, info
 
     def reduced_hessian(self, x, bc, model=None):
+        held = getattr(self, "_solved", None)
+        if (held is not None and held[1] is bc and held[2] is (model or self.model)
+                and np.array_equal(held[0], x)):
+            if self.frame is not None:
+                self._set_theta(held[3])
+            return held[4].tocsc()
         if self.frame is None:
             _, _, H = self.total(x, bc, model)
             return (self.Bt @ H @ self.B).tocsc()
