@@ -8,6 +8,11 @@ from pathlib import Path
 from ddsim.io.atomic import atomic_write_text
 
 
+def _g(v, nd):
+    """A number in %g form; other reference values (a solid fit's region names) as text."""
+    return f"{v:.{nd}g}" if isinstance(v, (int, float)) else html.escape(str(v))
+
+
 def _fmt(v, nd=2):
     return "—" if v is None else (f"{v:.{nd}f}" if isinstance(v, float) else html.escape(str(v)))
 
@@ -78,8 +83,9 @@ def run(specimen_dirs, out):
             if not f.exists():
                 continue
             fit = read_fit(f)
-            refs = "<br>".join(f"{html.escape(k)}: {r['value']:.4g} {html.escape(r['units'])} at {r['at']:.3g}"
-                               + (f" [{r['ci90'][0]:.4g}, {r['ci90'][1]:.4g}]" if r.get("ci90") else "")
+            refs = "<br>".join(f"{html.escape(k)}: {_g(r.get('value'), 4)} {html.escape(str(r.get('units', '')))}"
+                               f" at {_g(r.get('at'), 3)}"
+                               + (f" [{_g(r['ci90'][0], 4)}, {_g(r['ci90'][1], 4)}]" if r.get("ci90") else "")
                                for k, r in fit.get("reference", {}).items())
             parts.append(f"<tr><td>{m}</td><td>{fit['fit_seconds']:.1f}</td><td>{refs}</td></tr>")
         parts.append("</table>")

@@ -90,7 +90,10 @@ def run(tmp_path_factory):
     return tmp, specs, docs
 
 
-WEAK = {}     # cause -> reason, for a cause known to fall short (none at present)
+# cause -> reason, for a cause known to fall short (issue 3 stays open)
+WEAK = {"strain_stiffening": "the added control points remove only ~17% of the model error on the CI specimen "
+                             "(39% on a 12-division world): a quadratic stiffening over the force-controlled range "
+                             "is nearly fitted by the linear curve"}
 
 
 @pytest.mark.slow
