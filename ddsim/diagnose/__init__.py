@@ -277,9 +277,10 @@ def heldout(data, spec, opts, weights, fold_of, label):
 
 
 def force_errors(data, spec, ev, test):
-    """Per held-out frame of an experiment with force-driven clips: the force error (N) that puts
-    the simulated clip where it was measured, dF = C^-1 (t_sim - t_measured), with C the clip's
-    compliance from the frame's tangent stiffness (linearized; history terms left out of C)."""
+    """Per held-out frame of an experiment with force-driven clips: the cord-force error (N) that
+    puts the simulated clip where it was measured along the cord, dF = d.(t_sim - t_meas) / d.C.d,
+    with C the clip's compliance from the frame's tangent stiffness (linearized; history terms
+    left out of C)."""
     from ddsim.diagnose.model import Extended, frame_bc
     out = {}
     for e in data.exps:
@@ -295,10 +296,14 @@ def force_errors(data, spec, ev, test):
             lu = factorize(sc.reduced_hessian(x, bc, Extended(base, spec, h=float(st.dahl[f]))))
             for j, k in enumerate(sc.translating):
                 i0 = 3 * len(sc.free) + 3 * j
+                F = np.asarray(bc.forces[k], float)
+                if np.linalg.norm(F) <= 0:
+                    continue
+                d = F / np.linalg.norm(F)
                 C = lu.solve(sc.force_columns(k))[i0:i0 + 3]
                 dt = y[i0:i0 + 3] - np.asarray(bc.poses[k])[:3, 3]
-                dF = np.linalg.lstsq(C, dt, rcond=1e-8)[0]
-                out.setdefault(e.name, []).append(float(np.linalg.norm(dF)))
+                # along the cord only: across it the clip hangs like a pendulum (compliance ~ 1/0)
+                out.setdefault(e.name, []).append(float(abs(d @ dt) / max(d @ C @ d, 1e-12)))
     return out
 
 
