@@ -30,6 +30,24 @@ def factorize(H):
                      options={"SymmetricMode": True})
 
 
+def _backtrack(fun, y, step, E, g, gn):
+    """Armijo backtracking along `step`: (t, fun(y + t step)); t < 1e-10 when it fails."""
+    t, slope = 1.0, float(step @ g)
+    roundoff = 1e-13 * max(1.0, abs(E))
+    while True:
+        out = fun(y + t * step)
+        En, gn_ = out[0], out[1]
+        if En <= E + 1e-4 * t * slope:
+            break
+        # near the minimum the energy stops resolving progress: judge by the gradient then
+        if abs(En - E) <= roundoff and np.abs(gn_).max() < gn:
+            break
+        t *= 0.5
+        if t < 1e-10:
+            break
+    return t, out
+
+
 def newton(fun, y0, tol=1e-8, max_iter=200, max_step=None, label="", grad=None):
     """Minimize fun(y) -> (E, g, H). Newton steps, regularized (H + mu D) where H is not
     positive definite along the step, backtracking (Armijo) line search on E.
@@ -74,18 +92,7 @@ def newton(fun, y0, tol=1e-8, max_iter=200, max_step=None, label="", grad=None):
             m = np.abs(step).max()
             if m > max_step:
                 step *= max_step / m
-        t, slope = 1.0, float(step @ g)
-        roundoff = 1e-13 * max(1.0, abs(E))
-        while True:
-            En, gn_, Hn = fun(y + t * step)
-            if En <= E + 1e-4 * t * slope:
-                break
-            # near the minimum the energy stops resolving progress: judge by the gradient then
-            if abs(En - E) <= roundoff and np.abs(gn_).max() < gn:
-                break
-            t *= 0.5
-            if t < 1e-10:
-                break
+        t, (En, gn_, Hn) = _backtrack(fun, y, step, E, g, gn)
         if t < 1e-10:
             if gn < 100 * tol:
                 return y, NewtonInfo(it, E, gn, True, reg_count)
@@ -154,18 +161,7 @@ def _newton_chord(fun, grad, y0, tol, max_iter, max_step, label):
             raise SolveError(f"{label}: no descent direction found (|g| = {gn:.3e})")
         step = capped(step)
         unregularized = mu == 0
-        t, slope = 1.0, float(step @ g)
-        roundoff = 1e-13 * max(1.0, abs(E))
-        while True:
-            En, gn_ = grad(y + t * step)
-            if En <= E + 1e-4 * t * slope:
-                break
-            # near the minimum the energy stops resolving progress: judge by the gradient then
-            if abs(En - E) <= roundoff and np.abs(gn_).max() < gn:
-                break
-            t *= 0.5
-            if t < 1e-10:
-                break
+        t, (En, gn_) = _backtrack(grad, y, step, E, g, gn)
         if t < 1e-10:
             if gn < 100 * tol:
                 return y, NewtonInfo(it, E, gn, True, reg_count)
