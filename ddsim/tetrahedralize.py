@@ -26,6 +26,9 @@ import numpy as np
 
 MIN_DIHEDRAL_DEG = 1.0          # below this a tetrahedron is a sliver the FEM cannot use
 MAX_TRIES = 8
+# a run is accepted only at these (the stated bounds of the stage): fTetWild's optimization is not
+# deterministic, one run in several at the same length comes out with a radius-ratio mean ~0.55
+QUALITY_BOUNDS = {"min_dihedral_deg": 5.0, "radius_ratio_mean": 0.6}
 
 
 def log(msg):
@@ -144,7 +147,8 @@ def tetrahedralize(xyz: np.ndarray, tris: np.ndarray, elements: int, tolerance_r
     """(points, tets, info): a tet mesh of the closed surface (xyz, tris) with about `elements`
     tetrahedra. The ideal edge length starts from the volume (a regular tetrahedron of edge L
     has volume L^3 / (6 sqrt 2)) and is rescaled by (n / elements)^(1/3) after each run until
-    the count is within tolerance_rel; the closest run is kept if none is. Past some length
+    the count is within tolerance_rel and the quality within QUALITY_BOUNDS (a run below them is
+    redone at nearly the same length); the closest good run is kept if none is. Past some length
     fTetWild stops coarsening (it keeps the surface within the envelope): when a longer edge
     gives no fewer elements, the search restarts with fTetWild's coarsening pass on."""
     vol = enclosed_volume(xyz, tris)
@@ -159,11 +163,19 @@ def tetrahedralize(xyz: np.ndarray, tris: np.ndarray, elements: int, tolerance_r
         n = len(tets)
         tries.append({"edge_length_m": float(L), "coarsen": coarsen, "elements": int(n),
                       "seconds": round(time.perf_counter() - t0, 3)})
-        log(f"edge length {L * 1e3:.3f} mm{' (coarsen)' if coarsen else ''} -> {n} tetrahedra (target {elements})")
-        if best is None or abs(n - elements) < abs(len(best[1]) - elements):
-            best = (pts, tets, L, coarsen)
+        q = quality(pts, tets) if n else {}
+        good = bool(n) and all(q[k] > v for k, v in QUALITY_BOUNDS.items())
+        tries[-1].update({k: round(q[k], 4) for k in QUALITY_BOUNDS if k in q}, quality_ok=good)
+        log(f"edge length {L * 1e3:.3f} mm{' (coarsen)' if coarsen else ''} -> {n} tetrahedra (target {elements})"
+            + ("" if good else f", quality below bounds {q and {k: round(q[k], 3) for k in QUALITY_BOUNDS}}"))
+        rank = (not good, abs(n - elements))
+        if best is None or rank < best[4]:
+            best = (pts, tets, L, coarsen, rank)
         if abs(n - elements) <= tolerance_rel * elements:
-            break
+            if good:
+                break
+            L *= 1.01                # the count is right, the run is not: another run, nearly the same
+            continue
         if not coarsen and prev is not None and n > elements and L > prev[0] and n >= prev[1]:
             L, coarsen, prev, below, above = L0, True, None, None, None
             continue
@@ -179,10 +191,11 @@ def tetrahedralize(xyz: np.ndarray, tris: np.ndarray, elements: int, tolerance_r
             L = float(np.clip(L, below[0] + 0.1 * (above[0] - below[0]), above[0] - 0.1 * (above[0] - below[0])))
         else:
             L *= (n / elements) ** (1 / 3)
-    pts, tets, L, coarsen = best
+    pts, tets, L, coarsen, rank = best
     pts, tets = canonical(pts, tets)
     info = {"target_elements": int(elements), "tolerance_rel": float(tolerance_rel),
             "within_tolerance": bool(abs(len(tets) - elements) <= tolerance_rel * elements),
+            "quality_ok": not rank[0], "quality_bounds": dict(QUALITY_BOUNDS),
             "edge_length_m": float(L), "coarsen": bool(coarsen), "epsilon_rel": float(epsilon_rel), "tries": tries,
             "surface_volume_m3": vol}
     return pts, tets, info

@@ -82,7 +82,7 @@ def test_fetwild_mesh_quality_volume_and_count(meshed):
     xyz, tris, runs = meshed
     for pts, tets, info in runs:
         q = tz.quality(pts, tets)
-        assert info["within_tolerance"], info
+        assert info["within_tolerance"] and info["quality_ok"], info
         assert (tz.volumes(pts, tets) > 0).all()
         assert q["min_dihedral_deg"] > 5.0 and q["radius_ratio_mean"] > 0.6 and q["radius_ratio_min"] > 0.05, q
         np.testing.assert_allclose(q["volume_m3"], 0.12 * 0.12 * 0.06, rtol=5e-3)
