@@ -4,6 +4,13 @@ elements (the notes: ~20 min per example), one data-driven nonlinear static solv
 tetrahedralize stage on a rig bundle's rest surface.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/bench_tissue.py [--large] [--bundle results/pillow/measured/poke_01]
+    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_tissue.py --coverage 20 [--world-elements 1500]
+
+--coverage N: N seeded virtual-rig datasets (rig.virtual.tissue: its own mesh, the foam pillow's
+stiffening neo-Hookean truth with its stiff inclusion, sensor noise), each fitted with the
+specimen-level region model (ddsim.tissue.regions, the inclusion's ellipsoid as the user's region)
+and its emcee posterior; prints how often the 90 % interval holds the truth (the truth's small-strain
+E averaged over the region and over the rest, on the same quadrature) for E_rest, E_lump and the ratio.
 
 The meshes are boxes split into tets (a 120 x 120 x 60 mm pillow on a fixed plate); observations
 are synthetic (a stiff inclusion, 0.3 mm marker noise) - this measures speed, not accuracy.
@@ -18,6 +25,7 @@ import numpy as np
 
 from ddsim.io.bundle import Support
 from ddsim.tissue import bc, linear, models, nonlinear as nl, scene
+from ddsim.tissue import fem
 from ddsim.tissue.fem import box_mesh
 
 
@@ -99,12 +107,88 @@ def bench_tets(bundle_path, targets, epsilon_rel):
               f"{q['min_dihedral_deg']:.1f} deg")
 
 
+COVERAGE_POKES = [("poke_01", [0.018, -0.015], 0.03), ("poke_02", [-0.02, 0.02], 0.03), ("poke_03", [0.02, 0.02], 0.03)]
+
+
+def coverage_dataset(seed, folder, world_elements=1500, tet_elements=1500, depths=(0.002, 0.004), epsilon_rel=1e-3,
+                     posterior=(16, 400, 150), frames=2, truth="foam_pillow", refine=True, per_frame=True):
+    """One seeded dataset through capture -> tetrahedralize -> homogeneous fit -> region posterior:
+    {quantity: (ci90, median, fit, truth)} and timings."""
+    from ddsim.io import read_bundle
+    from ddsim.tetrahedralize import tetrahedralize
+    from ddsim.tissue import regions, stage
+    from rig.virtual.tissue import capture, truth_field
+    world = {"shape": "pillow", "elements": world_elements, "seed": seed, "plate": "contact", "markers": 40,
+             "truth": truth, "noise": {"position_m": 3e-4, "force_rel": 0.02, "force_offset_N": 0.01}}
+    t0 = time.perf_counter()
+    paths = []
+    for name, site, dia in COVERAGE_POKES:
+        spec = {"name": "pillow", "kind": "solid", "world": world,
+                "experiment": {"name": name, "type": "probe", "role": "fit", "probe_diameter_m": dia,
+                               "site_m": site, "depths_m": list(depths)}}
+        capture(spec, f"{folder}/{name}", plot=False)
+        paths.append(f"{folder}/{name}")
+    t_cap = time.perf_counter() - t0
+    bundles = [read_bundle(p) for p in paths]
+    pts, tets, _ = tetrahedralize(bundles[0].rest_xyz, bundles[0].triangles, tet_elements, epsilon_rel=epsilon_rel,
+                                  tolerance_rel=0.5)
+    body = scene.body(pts, tets)
+    s = stage.settings({"tissue": {"region_frames": frames}})
+    exps = stage.build(bundles, body, s, frames="shallow")
+    q_h, _, _, _ = models.fit_homogeneous(body, exps, "linear")
+    inc = truth_field(world, np.zeros((1, 3)))["inclusion"]
+    regs = regions.check_regions({"lump": {"center": inc["center_m"], "radii": inc["radii_m"]}})
+    frac = regions.fractions(body.X, body.mesh.tets, regs)
+    fr = [(e, f) for e in exps for f in e.frames]
+    refined = None
+    if refine:
+        body_r = scene.body(*fem.subdivide(body.X, body.mesh.tets))
+        refined = (body_r, [(e, f) for e in stage.build(bundles, body_r, s, frames="shallow") for f in e.frames],
+                   np.tile(frac, (1, 8)))
+    rf, chain, _, acc, qs, _ = regions.region_posterior(body, fr, frac, ["lump"], q_h, seed, *posterior, refined=refined,
+                                                        per_frame=per_frame)
+    c, r = regs["lump"]
+    E_at = lambda P: truth_field(world, P)["youngs_modulus_Pa"]          # noqa: E731
+    t_in = regions.truth_average(body.X, body.mesh.tets, c, r, E_at)
+    t_out = regions.truth_average(body.X, body.mesh.tets, c, r, E_at, outside=True)
+    truth_q = {"E_rest": t_out, "E_lump": t_in, "ratio_lump_to_rest": t_in / t_out}
+    fit_q = regions.quantities(rf.theta[None], ["lump"])
+    out = {k: (np.percentile(v, [5, 95]), float(np.median(v)), float(fit_q[k][0]), truth_q[k]) for k, v in qs.items()}
+    return out, {"capture_s": t_cap, "total_s": time.perf_counter() - t0, "elements": len(tets),
+                 "noise_scale": np.exp(np.median(chain[:, -2:], axis=0)), "acceptance": acc}
+
+
+def bench_coverage(n, **kw):
+    import tempfile
+    hits = {}
+    for seed in range(1, n + 1):
+        with tempfile.TemporaryDirectory() as d:
+            out, info = coverage_dataset(seed, d, **kw)
+        row = []
+        for k, (ci, med, fit_v, tv) in out.items():
+            ok = bool(ci[0] <= tv <= ci[1])
+            hits[k] = hits.get(k, 0) + ok
+            row.append(f"{k} [{ci[0]:.4g}, {ci[1]:.4g}] truth {tv:.4g} {'in' if ok else 'OUT'}")
+        print(f"seed {seed} ({info['elements']} tets, noise scales markers {info['noise_scale'][0]:.2f} force "
+              f"{info['noise_scale'][1]:.2f}, {info['total_s']:.0f} s): " + "; ".join(row), flush=True)
+    print(f"coverage over {n} seeded datasets (90 % intervals): "
+          + ", ".join(f"{k} {v}/{n}" for k, v in hits.items()))
+    return hits
+
+
 if __name__ == "__main__":
     ap = argparse.ArgumentParser()
     ap.add_argument("--large", action="store_true", help="also the ~8,261-element mesh")
     ap.add_argument("--bundle", help="a solid bundle folder: also time stage tetrahedralize on its rest surface")
     ap.add_argument("--epsilon-rel", type=float, default=1e-3)
+    ap.add_argument("--coverage", type=int, default=0, help="only the coverage study over this many seeded datasets")
+    ap.add_argument("--world-elements", type=int, default=1500)
+    ap.add_argument("--tet-elements", type=int, default=1500)
+    ap.add_argument("--no-refine", action="store_true", help="coverage: no discretization error term")
     a = ap.parse_args()
+    if a.coverage:
+        bench_coverage(a.coverage, world_elements=a.world_elements, tet_elements=a.tet_elements, refine=not a.no_refine)
+        raise SystemExit(0)
     bench((10, 10, 3))            # 1,800 elements
     if a.large:
         bench((15, 15, 6))        # 8,100 elements

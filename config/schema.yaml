@@ -43,6 +43,7 @@ properties:
       optimizer: {description: CasADi nlpsol plugin, type: string, minLength: 1, default: ipopt}
       max_iter: {type: integer, minimum: 1, default: 40}
       frames_per_experiment: {description: 0 = all frames, type: integer, minimum: 0, default: 0}
+      coarse_divisions: {description: "multilevel fit: the incremental fit (scale search, knot insertion) on this coarser grid, then each stage refined on the fitting grid; 0 = off; absent = divisions // 2 from 20 divisions up", type: integer, minimum: 0}
       posterior:
         type: object
         additionalProperties: false
@@ -51,6 +52,52 @@ properties:
           walkers: {type: integer, minimum: 2, default: 32}
           steps: {type: integer, minimum: 1, default: 1200}
           burn: {type: integer, minimum: 0, default: 400}
+      tissue:
+        description: "solid specimens' fit (ddsim/tissue/stage.py DEFAULTS; docs/tissue.md): the cloth keys above do not apply, fit.posterior does unless tissue.posterior is given"
+        type: object
+        additionalProperties: false
+        default: {}
+        properties:
+          frames_per_bundle: {description: "data-driven examples per fitting bundle: evenly spaced touching frames ending at the deepest (0 = all)", type: integer, minimum: 0, default: 2}
+          gamma_grid: {description: "candidates of the smoothness weight gamma of ||L p||^2, chosen by held-out-marker cross-validation", type: array, items: {type: number, exclusiveMinimum: 0}, minItems: 1, default: [0.1, 1.0, 10.0, 100.0]}
+          gamma_nu_factor: {description: "nu's smoothness weight is this times gamma (surface markers barely see nu)", type: number, exclusiveMinimum: 0, default: 10.0}
+          cv_folds: {description: marker folds of the cross-validation, type: integer, minimum: 2, default: 3}
+          cv_examples: {description: "examples (the deepest) the cross-validation runs on", type: integer, minimum: 1, default: 2}
+          ridge: {description: "weight of the ridge to the homogeneous fit (keeps the constant mode determined)", type: number, minimum: 0, default: 1.0e-3}
+          merge_radius: {description: "strain distance under which two RBF samples of an element are merged", type: number, minimum: 0, default: 2.0e-3}
+          load_steps: {description: Neo-Hookean load increments, type: integer, minimum: 1, default: 4}
+          dd_load_steps: {description: "data-driven load increments (1: Newton from the small-strain linear state)", type: integer, minimum: 1, default: 1}
+          dd_tol: {description: "data-driven Newton tolerance: last step / largest displacement", type: number, exclusiveMinimum: 0, default: 1.0e-3}
+          stick: {description: "disc contact: stuck (true) or frictionless (false) tangentially", type: boolean, default: false}
+          contact_margin: {description: "surface vertices within the disc radius plus this x the mean surface edge are under the disc", type: number, minimum: 0, default: 0.25}
+          max_iter: {description: "iterations of the per-example Levenberg-Marquardt and of the region model's Gauss-Newton", type: integer, minimum: 1, default: 30}
+          region_frames: {description: "the shallowest touching frames per fitting bundle the region model is fitted to (the linear regime)", type: integer, minimum: 1, default: 2}
+          depth_sigma_factor: {description: "region posterior: each frame's disc depth is uncertain by this x the bundle's position noise (the rig locates the probe by shaft markers); 0 = exact", type: number, minimum: 0, default: 1.0}
+          region_refine: {description: "region posterior: estimate the fitting mesh's discretization error by one uniform split (8 x the elements) and sample its remainder", type: boolean, default: true}
+          regions:
+            description: "regions whose small-strain stiffness (and ratio to the rest) the data-driven fit reports with 90 % credible intervals; default: the top 10 % of the fitted field"
+            type: object
+            propertyNames: {$ref: "#/$defs/name"}
+            additionalProperties:
+              description: "a ball {center, radius} or an axis-aligned ellipsoid {center, radii}, in m"
+              type: object
+              additionalProperties: false
+              required: [center]
+              oneOf:
+                - {required: [radius], not: {required: [radii]}, description: "radius: a ball"}
+                - {required: [radii], not: {required: [radius]}, description: "radii: an ellipsoid"}
+              properties:
+                center: {type: array, items: {type: number}, minItems: 3, maxItems: 3}
+                radius: {type: number, exclusiveMinimum: 0}
+                radii: {type: array, items: {type: number, exclusiveMinimum: 0}, minItems: 3, maxItems: 3}
+          posterior:
+            description: "emcee of the solid fits; keys given here override fit.posterior"
+            type: object
+            additionalProperties: false
+            properties:
+              walkers: {type: integer, minimum: 2}
+              steps: {type: integer, minimum: 1}
+              burn: {type: integer, minimum: 0}
   diagnose:
     description: settings of the diagnose stage (docs/diagnose.md); a specimen with a diagnose block is diagnosed
     $ref: "#/$defs/diagnose"

@@ -220,3 +220,21 @@ def box_mesh(size=(1.0, 1.0, 1.0), divisions=(2, 2, 2), origin=(0.0, 0.0, 0.0)):
     paths = [[0, 1, 2, 6], [0, 2, 3, 6], [0, 3, 7, 6], [0, 7, 4, 6], [0, 4, 5, 6], [0, 5, 1, 6]]
     tets = np.concatenate([c[:, p] for p in paths])
     return X, tets
+
+
+def subdivide(X, tets):
+    """Each tet split into 8 at its edge midpoints (4 corner tets + the octahedron cut along one
+    diagonal): the same geometry at half the edge length, for discretization-error estimates."""
+    X = np.asarray(X, float)
+    tets = np.asarray(tets, np.int64)
+    pairs = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
+    e = np.sort(tets[:, pairs].reshape(-1, 2), axis=1)
+    uniq, inv = np.unique(e, axis=0, return_inverse=True)
+    mid = len(X) + inv.reshape(-1, 6)                       # m01 m02 m03 m12 m13 m23
+    Xn = np.vstack([X, 0.5 * (X[uniq[:, 0]] + X[uniq[:, 1]])])
+    v0, v1, v2, v3 = tets.T
+    m01, m02, m03, m12, m13, m23 = mid.T
+    out = [np.stack(t, axis=1) for t in (
+        (v0, m01, m02, m03), (m01, v1, m12, m13), (m02, m12, v2, m23), (m03, m13, m23, v3),
+        (m01, m02, m03, m13), (m01, m02, m12, m13), (m02, m03, m13, m23), (m02, m12, m13, m23))]
+    return Xn, np.concatenate(out)

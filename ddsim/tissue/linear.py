@@ -59,13 +59,16 @@ def residual(exp, fr, sol, markers=None):
 
 def parameter_vectors(mesh, E, nu, u):
     """d(K_e u_e)/d log E_e and d(K_e u_e)/d logit(2 nu_e) at fixed u, per element (n, 12) each."""
-    n = mesh.n_elements
     ue = mesh.element_vectors(u)
+    return parameter_vectors_of(np.einsum("nij,nj->ni", mesh.KG, ue), np.einsum("nij,nj->ni", mesh.KH, ue), E, nu)
+
+
+def parameter_vectors_of(KGu, KHu, E, nu):
+    """parameter_vectors from K^G_e u_e and K^H_e u_e (n, 12); vE = K_e u_e itself."""
+    n = len(KGu)
     nu_ = np.asarray(nu, float)
     c = np.broadcast_to(E / ((1 + nu_) * (1 - 2 * nu_)), (n,))
     nu_ = np.broadcast_to(nu_, (n,))
-    KGu = np.einsum("nij,nj->ni", mesh.KG, ue)
-    KHu = np.einsum("nij,nj->ni", mesh.KH, ue)
     vE = c[:, None] * (KGu + nu_[:, None] * KHu)                    # dK_e/dlogE u_e = K_e u_e
     dc = c * (1 + 4 * nu_) / ((1 + nu_) * (1 - 2 * nu_))
     vN = (dc[:, None] * (KGu + nu_[:, None] * KHu) + c[:, None] * KHu) * (nu_ * (1 - 2 * nu_))[:, None]

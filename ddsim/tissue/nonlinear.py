@@ -17,7 +17,7 @@ import scipy.sparse.linalg as spla
 
 from ddsim.solve import factorize, newton
 from ddsim.tissue import bc, neohookean as nh, rbf
-from ddsim.tissue.linear import parameter_vectors, params
+from ddsim.tissue.linear import parameter_vectors_of, params
 
 
 @dataclass
@@ -58,20 +58,34 @@ class DataDrivenState:
 
     def __init__(self, mesh, model: rbf.RBFModel, u):
         n = mesh.n_elements
-        self.mesh, self.u = mesh, np.asarray(u, float).ravel()
-        q, self.dq = rbf.evaluate_gradient(model, mesh.strain(self.u))     # (n, 2), (n, 2, 6)
+        self.mesh, self.model, self.u = mesh, model, np.asarray(u, float).ravel()
+        self.eps = mesh.strain(self.u)
+        q = rbf.evaluate(model, self.eps)                                   # (n, 2)
         self.E, self.nu = params(q.T.ravel(), n)
-        self.K = mesh.stiffness(self.E, self.nu)
-        self.f = self.K @ self.u
+        # f = sum_e K_e u_e element by element: the line search's trial states need f alone, so the
+        # global K (and the RBF's strain gradient) wait until a tangent is asked for
+        ue = mesh.element_vectors(self.u)
+        self._KGu, self._KHu = np.einsum("nij,nj->ni", mesh.KG, ue), np.einsum("nij,nj->ni", mesh.KH, ue)
+        c = self.E / ((1 + self.nu) * (1 - 2 * self.nu))
+        self.f = np.bincount(mesh.dofs.ravel(), (c[:, None] * (self._KGu + self.nu[:, None] * self._KHu)).ravel(),
+                             minlength=3 * mesh.n_vertices)
         self._parts = None
+        self._K = None
+
+    @property
+    def K(self):
+        if self._K is None:
+            self._K = self.mesh.stiffness(self.E, self.nu)
+        return self._K
 
     def _tangent_parts(self):
         """(vE, vN, gE, gN): dK_e u_e / dp_e and dp_e / du_e per element (only when a tangent is needed:
         the line search's trial states need the forces alone)."""
         if self._parts is None:
-            vE, vN = parameter_vectors(self.mesh, self.E, self.nu, self.u)
+            _, dq = rbf.evaluate_gradient(self.model, self.eps)              # (n, 2, 6)
             Bf = _feature_matrix(self.mesh)
-            self._parts = (vE, vN, np.einsum("nj,njk->nk", self.dq[:, 0], Bf), np.einsum("nj,njk->nk", self.dq[:, 1], Bf))
+            vE, vN = parameter_vectors_of(self._KGu, self._KHu, self.E, self.nu)
+            self._parts = (vE, vN, np.einsum("nj,njk->nk", dq[:, 0], Bf), np.einsum("nj,njk->nk", dq[:, 1], Bf))
         return self._parts
 
     def tangent_apply(self, w):
@@ -84,7 +98,9 @@ class DataDrivenState:
 
     def tangent_matrix(self):
         vE, vN, gE, gN = self._tangent_parts()
-        return self.K + self.mesh.assemble(vE[:, :, None] * gE[:, None, :] + vN[:, :, None] * gN[:, None, :])
+        T = self.mesh.assemble(np.stack([vE, vN], axis=2) @ np.stack([gE, gN], axis=1))    # (n, 12, 2) @ (n, 2, 12)
+        T.data += self.K.data           # the same pattern (TetMesh.pattern): no sparse addition
+        return T
 
 
 def _newton_increment(mesh, model, red, u, tol, max_iter, max_halvings, stats):

@@ -3,8 +3,9 @@
 fit: the homogeneous baselines (linear, Neo-Hookean) by IPOPT; the data-driven model by per-example
 Levenberg-Marquardt fits of per-element (E, nu) with gamma chosen by held-out-marker cross-validation,
 then the strain-space RBF over the examples. Posterior (emcee, on the forward model linearized at
-the fit) over the quantities a user asks about: the homogeneous parameters, or region-wise stiffness
-scale factors of the fitted field (a region's stiffness, the stiff region's stiffness ratio).
+the fit) over the quantities a user asks about: the homogeneous parameters, or (data-driven) the
+small-strain stiffness of the user's regions and their ratio to the rest, from the specimen-level
+region model of ddsim.tissue.regions fitted to the shallow frames of all fitting bundles.
 validate: every model simulated on every frame of every bundle, marker errors and force residuals.
 """
 from __future__ import annotations
@@ -16,7 +17,7 @@ import time
 import numpy as np
 
 from ddsim.solve import SolveError
-from ddsim.tissue import linear as lin, models, nonlinear as nl, rbf, scene
+from ddsim.tissue import fem, linear as lin, models, nonlinear as nl, rbf, regions, scene
 
 DEFAULTS = {
     "frames_per_bundle": 2,          # examples per fitting bundle: evenly spaced frames ending at the deepest
@@ -31,7 +32,10 @@ DEFAULTS = {
     "dd_tol": 1e-3,                  # data-driven Newton: last step / largest displacement
     "stick": False,                  # disc contact: frictionless (False) or stuck (True) tangentially
     "contact_margin": 0.25,          # surface vertices within radius + this x the mean surface edge are under the disc (coarse meshes)
-    "regions": None,                 # {name: {"center": [x, y, z], "radius": r}} (m); default: the stiff region
+    "regions": None,                 # {name: {"center": [x, y, z], "radius": r | "radii": [a, b, c]}} (m); default: the stiff region
+    "region_frames": 2,              # shallowest touching frames per fitting bundle the region model is fitted to
+    "region_refine": True,           # region posterior: the mesh's discretization error from the once-split mesh
+    "depth_sigma_factor": 1.0,       # region posterior: each frame's disc depth is uncertain by this x the position noise
     "max_iter": 30,
     "posterior": {"walkers": 24, "steps": 600, "burn": 200},
 }
@@ -43,7 +47,11 @@ def log(msg):
 
 def settings(cfg):
     """The `fit.tissue` block over the defaults (the cloth keys of `fit:` do not apply)."""
-    s = {**DEFAULTS, **(cfg.get("tissue") or {})}
+    given = cfg.get("tissue") or {}
+    unknown = sorted(set(given) - set(DEFAULTS))
+    if unknown:     # the config schema stops these too; this is for --fit-config given by hand
+        raise ValueError(f"fit.tissue.{unknown[0]}: unknown key (one of {', '.join(DEFAULTS)})")
+    s = {**DEFAULTS, **given}
     s["posterior"] = {**DEFAULTS["posterior"], **(cfg.get("posterior") or {}), **((cfg.get("tissue") or {}).get("posterior") or {})}
     s["seed"] = int(cfg.get("seed", 0))
     return s
@@ -96,10 +104,14 @@ def glued_surface(bundle):
 
 
 def build(bundles, body, s, frames="fit"):
+    """Experiments on `body`: frames "fit" (pick_frames), "shallow" (the `region_frames` shallowest
+    frames where the disc touches: the linear regime the region model assumes) or "all"."""
     exps = []
     for b in bundles:
         fr = pick_frames(b, s["frames_per_bundle"]) if frames == "fit" else None
         e = scene.experiment(b, body, fr, stick=s["stick"], glued=glued_surface(b), contact_margin=s["contact_margin"])
+        if frames == "shallow":
+            e.frames = sorted(e.frames, key=lambda f: f.depth)[:max(1, int(s["region_frames"]))]
         if e.frames:
             exps.append(e)
     return exps
@@ -230,17 +242,14 @@ def sample_posterior(post, theta_hat, seed, walkers, steps, burn):
 
 
 def regions_of(body, s, logE_mean):
-    """name -> element mask. Default: `stiff` = elements whose fitted log E is above the 90th percentile."""
-    cent = body.X[body.mesh.tets].mean(1)
+    """(names, volume fractions (k, n), how they were chosen) of the regions a user asks about
+    (`fit.tissue.regions`: balls or ellipsoids); default `stiff` = the elements whose fitted log E
+    is above the 90th percentile (a data-chosen region: no truth to compare it with)."""
     if s["regions"]:
-        out = {}
-        for name, reg in s["regions"].items():
-            m = np.linalg.norm(cent - np.asarray(reg["center"], float), axis=1) <= float(reg["radius"])
-            if not m.any():
-                raise ValueError(f"fit.tissue.regions.{name}: no element centroid within the sphere")
-            out[name] = m
-        return out
-    return {"stiff": logE_mean >= np.percentile(logE_mean, 90)}
+        regs = regions.check_regions(s["regions"])
+        return list(regs), regions.fractions(body.X, body.mesh.tets, regs), "fit.tissue.regions"
+    m = logE_mean >= np.percentile(logE_mean, 90)
+    return ["stiff"], m[None].astype(float), "top 10 % of the fitted field"
 
 
 def ci(x):
@@ -297,10 +306,18 @@ def run_fit(bundle_paths, model_name, cfg, out, posterior_out, plots_dir, tet_pa
         sims, extra = {}, {}
         sim = Simulator({**result, "model": model_name}, body, s)
     else:
-        fit_seconds, chain, lp, acc, names, sims, sim, extra = _fit_data_driven(body, exps, q_h, s, result, rng_seed, pc, t0)
+        post_exps, split = build(fitb, body, s, frames="shallow"), None
+        if s["region_refine"]:
+            body_r = scene.body(*fem.subdivide(body.X, body.mesh.tets))
+            split = (body_r, build(fitb, body_r, s, frames="shallow"))
+        fit_seconds, chain, lp, acc, names, sims, sim, extra = _fit_data_driven(body, exps, q_h, s, result, rng_seed, pc, t0,
+                                                                                post_exps, split)
         result["field"]["arrays"] = os.path.basename(str(posterior_out))
     result["fit_seconds"] = fit_seconds
-    result["posterior"] = {"method": "emcee on the forward model linearized at the fit", "acceptance": acc,
+    result["posterior"] = {"method": ("emcee on the forward model linearized at the fit" if model_name != "data_driven" else
+                                      ("emcee on the specimen-level region model (ddsim.tissue.regions) linearized at its fit: per-frame "
+                                       "disc depth offsets, the split mesh's discretization error, free marker and force noise scales")),
+                           "acceptance": acc,
                            "samples": int(len(chain))}
     errors, curves = {}, {}
     for e in exps:
@@ -324,7 +341,9 @@ def _ref(v, samples, units, at="homogeneous"):
     return {"value": float(np.median(samples)), "fit": float(v), "units": units, "at": at, "ci90": ci(samples)}
 
 
-def _fit_data_driven(body, exps, q_h, s, result, seed, pc, t0):
+def _fit_data_driven(body, exps, q_h, s, result, seed, pc, t0, post_exps=None, split=None):
+    """The per-example fits, the RBF, and the region posterior on `post_exps` (the shallow frames;
+    `split` = (split body, its experiments) for the discretization error term)."""
     n = body.mesh.n_elements
     q_ref = np.concatenate([np.full(n, q_h[0]), np.full(n, q_h[1])])
     examples = [(e, [fr]) for e in exps for fr in e.frames]
@@ -350,35 +369,38 @@ def _fit_data_driven(body, exps, q_h, s, result, seed, pc, t0):
                     "field_strain": np.asarray(strains, np.float64)}
     logE = np.array([r.q[:n] for r in fits])
     logE_mean = logE.mean(0)
-    regions = regions_of(body, s, logE_mean)
-    # posterior over log scale factors (one per region, one for the rest) of the fitted fields
-    Jcols, r0s = [], []
-    masks = list(regions.values())
-    rest = ~np.any(masks, axis=0)
-    groups = masks + [rest]
-    for (e, frs), r in zip(examples, fits):
-        E, nu = lin.params(r.q, n)
-        for fr, sol in zip(frs, r.solutions):
-            J = lin.jacobian(body, e, fr, sol, E, nu)[:, :n]
-            Jcols.append(np.stack([J[:, m].sum(1) for m in groups], axis=1))
-            r0s.append(lin.residual(e, fr, sol))
-    J = np.vstack(Jcols)
-    r0 = np.concatenate(r0s)
-    k = len(groups)
-    post = GaussianLinearized(r0, J, np.zeros(k), np.full(k, -np.log(10.0)), np.full(k, np.log(10.0)))
-    chain, lp, acc = sample_posterior(post, np.zeros(k), seed, pc["walkers"], pc["steps"], pc["burn"])
+    names, frac, how = regions_of(body, s, logE_mean)
+    # the specimen-level region model fitted to the shallow frames of every fitting bundle (not the
+    # regularized field: its gamma ||L p||^2 smooths a stiff region into its surroundings)
+    refined = None
+    if split is not None:
+        # fem.subdivide puts child j of element e at j n + e: the same region on both meshes
+        refined = (split[0], [(e, fr) for e in split[1] for fr in e.frames], np.tile(frac, (1, 8)))
+    frames = [(e, fr) for e in (post_exps or exps) for fr in e.frames]
+    log(f"data_driven: region posterior ({', '.join(names)}) on {len(frames)} shallow frames"
+        + (f", discretization error from the {refined[0].mesh.n_elements}-element split mesh" if refined else ""))
+    rf, chain, lp, acc, qs, pnames = regions.region_posterior(
+        body, frames, frac, names, q_h, seed, pc["walkers"], pc["steps"], pc["burn"], max_iter=s["max_iter"],
+        refined=refined, depth_sigma_factor=float(s["depth_sigma_factor"]))
     ref = {}
-    gm_rest = float(np.exp(np.mean(logE_mean[rest])))
-    for j, (name, m) in enumerate(regions.items()):
-        gm = float(np.exp(np.mean(logE_mean[m])))
-        ref[f"E_{name}"] = _ref(gm, gm * np.exp(chain[:, j]), "Pa", at=f"region {name}, geometric mean over examples")
-        ref[f"ratio_{name}_to_rest"] = _ref(gm / gm_rest, gm / gm_rest * np.exp(chain[:, j] - chain[:, -2]), "1",
-                                            at=f"region {name} vs the rest")
-    ref["E_rest"] = _ref(gm_rest, gm_rest * np.exp(chain[:, -2]), "Pa", at="outside the regions")
+    fit_vals = regions.quantities(rf.theta[None], names)
+    for key, smp in qs.items():
+        units = "Pa" if key.startswith("E_") else "1"
+        ref[key] = _ref(float(fit_vals[key][0]), smp, units,
+                        at=f"specimen-level region model ({how}), small-strain Young's modulus")
     result["reference"] = ref
-    result["regions"] = {name: int(m.sum()) for name, m in regions.items()}
+    result["stages"].append({"stage": "region model (Gauss-Newton, linear FEM, shallow frames)",
+                             "frames": [{"experiment": e.name, "frame": int(fr.index)} for e, fr in frames],
+                             "iterations": rf.iterations,
+                             "theta": dict(zip(pnames, [float(v) for v in rf.theta[:len(names) + 2]])),
+                             "depth_offsets_m": [float(v) for v in rf.theta[len(names) + 2:]],
+                             "noise_scale_median": {"markers": float(np.exp(np.median(chain[:, -2]))),
+                                                    "force": float(np.exp(np.median(chain[:, -1])))}})
+    names_out = pnames
+    result["regions"] = {nm: {"volume_m3": float(f @ body.mesh.vol), "elements_touched": int(np.count_nonzero(f))}
+                         for nm, f in zip(names, frac)}
     result["parameters"] = {"E_median": _const(float(np.exp(np.median(logE))), "Pa")}
-    names = [f"log_scale_{nm}" for nm in regions] + ["log_scale_rest", "log_noise_scale"]
+    names = names_out
     sim = Simulator({**result, "model": "data_driven"}, body, s, field={
         "log_E": field_arrays["field_log_E"], "logit_2nu": field_arrays["field_logit_2nu"], "strain": field_arrays["field_strain"]})
     log(f"data_driven: {np.mean(per_example):.2f} s per example, gamma {gamma:g}")
