@@ -6,7 +6,7 @@ evaluated) and frame solves, and peak memory. Wall-clock and CPU seconds are bot
 shared machine the CPU time is the reproducible figure.
 
 Usage: python bench/bench_fit.py [divisions] [--world-divisions N] [--models stvk,spring,...]
-                                 [--bundles DIR] [--posterior]
+                                 [--bundles DIR] [--posterior] [--threads 2] [--coarse N]
 """
 import argparse
 import resource
@@ -72,6 +72,8 @@ if __name__ == "__main__":
     ap.add_argument("--models", default="stvk,soft_constraints,spring")
     ap.add_argument("--bundles", default=None, help="directory to keep (and reuse) the captured bundles")
     ap.add_argument("--posterior", action="store_true", help="run the whole stage (fit + posterior) for the first model")
+    ap.add_argument("--threads", type=int, default=2, help="experiments simulated concurrently (the fit rule's threads)")
+    ap.add_argument("--coarse", type=int, default=None, help="multilevel coarse grid divisions (0: off; default: auto)")
     a = ap.parse_args()
     div = a.divisions
     wdiv = a.world_divisions or max(2 * div, 24)
@@ -95,7 +97,8 @@ if __name__ == "__main__":
         clock.t.clear()
         clock.newton = 0
         w0, c0 = time.perf_counter(), time.process_time()
-        res, exps, _ = F.fit_model(fitb, model, div, fc.get("max_knots", 3), fc.get("max_iter", 40), step)
+        res, exps, _ = F.fit_model(fitb, model, div, fc.get("max_knots", 3), fc.get("max_iter", 40), step,
+                                   coarse=a.coarse, threads=a.threads)
         wall, cpu = time.perf_counter() - w0, time.process_time() - c0
         V = exps[0].scene.model.mesh.n_vertices
         ev, so, se, ba = clock.get("evaluate"), clock.get("solve"), clock.get("sensitivities"), clock.get("basis")
@@ -105,13 +108,20 @@ if __name__ == "__main__":
               f"{wall:.1f} s wall, {cpu:.1f} s CPU (goal 60 s: ratio {wall / 60:.2f} wall, {cpu / 60:.2f} CPU)")
         print(f"    static solves {so[1]:.1f} s CPU ({so[2]} frame solves, {clock.newton} Newton iterations), "
               f"sensitivities {se[1] + ba[1]:.1f} s CPU ({se[2]} frames; dg/dc {ba[1]:.1f} s), "
-              f"IPOPT + residuals + the rest {cpu - so[1] - se[1] - ba[1]:.1f} s CPU; "
+              f"IPOPT + residuals + the rest {cpu - so[1] - se[1] - ba[1]:.1f} s CPU"
+              f"{' (threads overlap: the split is approximate)' if a.threads > 1 else ''}; "
               f"{sims} simulations (parameter vectors evaluated, {ev[2]} calls)")
         for s in res["stages"]:
             if not s.get("skipped"):
                 print(f"    stage {s['stage']}: cost {s['cost']:.5g}, {s['evaluations']} simulations, knots "
                       + ", ".join(f"{c}: {len(res['parameters'][c]['knots'])}" for c in res['parameters']))
+        ml = res.get("meta", {}).get("multilevel")
+        if ml:
+            print(f"    multilevel: incremental fit on {ml['coarse_divisions']} divisions in {ml['coarse_seconds']:.1f} s "
+                  "wall (its costs: " + ", ".join(f"{s['stage']} {s['cost']:.5g}" for s in ml["coarse_stages"]
+                                                  if "cost" in s) + "), then refined on the fitting grid")
     if a.posterior:
-        doc = F.run(paths, a.models.split(",")[0], fc, out / "fit.json", out / "post.npz", out / "plots")
+        doc = F.run(paths, a.models.split(",")[0], {**fc, "coarse_divisions": a.coarse} if a.coarse is not None
+                    else fc, out / "fit.json", out / "post.npz", out / "plots", threads=a.threads)
         print(f"stage fit {a.models.split(',')[0]}: {doc['fit_seconds']:.1f} s fit, posterior {doc['posterior']['seconds']:.1f} s")
     print(f"peak memory {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")

@@ -14,6 +14,17 @@ cloth_experiments:
   corner_pull_1: {type: corner_pull, variant: 1, role: validation}
   corner_pull_2: {type: corner_pull, variant: 2, role: validation}
 
+# The low-cost protocol of Wang et al. 2011 (notes sec. 3.5, Fig. 20): biaxial weight tests on
+# samples cut at 0/45/90 deg bias and drapes over a table edge; a fourth bias (22.5 deg) held out.
+wang_experiments:
+  biaxial_0:   {type: biaxial, bias_deg: 0, role: fit}
+  biaxial_45:  {type: biaxial, bias_deg: 45, role: fit}
+  biaxial_90:  {type: biaxial, bias_deg: 90, role: fit}
+  drape_0:     {type: drape, bias_deg: 0, role: fit}
+  drape_45:    {type: drape, bias_deg: 45, role: fit}
+  drape_90:    {type: drape, bias_deg: 90, role: fit}
+  biaxial_22:  {type: biaxial, bias_deg: 22.5, role: validation}
+
 # The pokes of the virtual pillow (Bickel et al. 2009; notes ch. 4): probe disc, site on the top
 # face (m, from its centre), depths (m). A small set for make run; config/examples/pillow.yaml
 # has the notes' 48 examples.
@@ -45,6 +56,7 @@ diagnose:
 specimens:
   gray-interlock:
     kind: cloth
+    models: [spring, soft_constraints, stvk, wang]   # wang: the Wang et al. 2011 table on Miguel's tests
     world:
       truth: gray-interlock   # a shipped Wang et al. 2011 table, or a path to any table .json
       divisions: 20
@@ -61,6 +73,20 @@ specimens:
       noise: {position_m: 3.0e-4, force_rel: 0.01, force_offset_N: 0.005}
       protocol: {max_force_N: 1.5, cycles: 3, frames_per_ramp: 4}
       effects: []
+  # The Wang et al. 2011 protocol on denim (its table is stable as an energy as shipped), fitted by
+  # both families (the Wang table; Miguel's soft_constraints, stvk). Coarse for make run: 6 tests per
+  # sample (bottom 0/300/600 g x side 0/400 g, not the paper's 7 x 5) on a 16-division world
+  # (config/examples/wang-gray-interlock.yaml has the full protocol). No spring model: its springs
+  # run along the fitting grid's lines, which are the threads only for a sample cut at 0 or 90 deg.
+  wang-denim:
+    kind: cloth
+    protocol: wang2011
+    models: [wang, soft_constraints, stvk]
+    world:
+      truth: {table: 11oz-black-denim, form: energy}
+      seed: 31
+      noise: {position_m: 4.0e-4, force_rel: 0.01, force_offset_N: 0.005}
+      wang2011: {divisions: 16, drape_divisions: 20, bottom_g: [0, 300, 600], side_g: [0, 400]}
   # A specimen with a hidden effect: isotropic linear St.VK plus a warp/weft difference the
   # diagnosis must find blind (only rig/virtual reads world:).
   hidden-anisotropy:

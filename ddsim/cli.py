@@ -44,9 +44,10 @@ def cmd_fit(a):
         return
     if a.model == "wang":
         from ddsim.wang_fit import run
+        run(a.bundles, a.model, cfg, a.out, a.posterior, a.plots)
     else:
         from ddsim.fit import run
-    run(a.bundles, a.model, cfg, a.out, a.posterior, a.plots)
+        run(a.bundles, a.model, cfg, a.out, a.posterior, a.plots, threads=a.threads)
 
 
 def cmd_validate(a):
@@ -99,6 +100,7 @@ def parser():
     s.add_argument("--posterior", required=True, help="posterior npz")
     s.add_argument("--tets", help="solid specimens: the tet mesh (results/{specimen}/tet.vtu)")
     s.add_argument("--plots", required=True, help="folder for the plots")
+    s.add_argument("--threads", type=int, default=1, help="cloth: experiments simulated concurrently (default 1)")
     s.add_argument("bundles", nargs="+", help="bundle folders")
     s.set_defaults(func=cmd_fit)
 

@@ -7,20 +7,24 @@ from __future__ import annotations
 import os
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
 
 from ddsim.cloth.curves import StiffnessCurve
-from ddsim.cloth.experiment import build_experiment, initial_positions
+from ddsim.cloth.experiment import build_experiment, fitting_grid, initial_positions
 from ddsim.cloth.models import CURVES, MEASURES, UNITS, UNITS_SPRING_BEND, build_model, default_values
 from ddsim.solve import SolveError
 
-# (stage name, curves it fits, experiment types it uses)
+# (stage name, curves it fits, experiment types it uses). The Wang et al. 2011 protocol (notes
+# sec. 3.5) has no test of near-isolated strain: its biaxial tests fit the three membrane curves
+# together (stage "membrane"), its drapes the bending curves.
 STAGES = (("stretch", ("stretch_warp", "stretch_weft"), ("stretch",)),
           ("shear", ("shear",), ("shear",)),
-          ("bend", ("bend_warp", "bend_weft"), ("bend",)))
+          ("membrane", ("stretch_warp", "stretch_weft", "shear"), ("biaxial",)),
+          ("bend", ("bend_warp", "bend_weft"), ("bend", "drape")))
 LOG_BOUNDS = {"membrane": (np.log(1e-2), np.log(1e6)), "bending": (np.log(1e-12), np.log(1e2))}
 POSITION_FLOOR = 1e-4      # m: residual scale when a bundle states no position noise
 PREDICT_MAX_LOG_STEP = 1.0  # largest log-parameter step over which a solve starts from the first-order prediction
@@ -43,6 +47,7 @@ class Problem:
     # for a first-order prediction of the next solve's start (fewer Newton iterations)
     _at: dict = field(default_factory=dict, repr=False)
     _tangent: dict = field(default_factory=dict, repr=False)
+    threads: int = 1                  # experiments simulated concurrently
 
     def forget(self):
         """Drop this problem's cached frames (the cache may hold other stages' too)."""
@@ -79,50 +84,60 @@ class Problem:
     def evaluate(self, q, jacobian=True):
         """Stacked weighted residuals r (N,) and, if asked, J = dr/dq (N, nq)."""
         vals = self.unpack(q)
-        rs, Js = [], []
         self.n_evals += 1
         sig = self._signature()
-        for e in self.experiments:
-            model = e.scene.model.with_curves(self.curves, vals)
-            sigma = max(e.noise.get("position_m", 0.0), POSITION_FLOOR)
-            x_prev = bc_prev = None
-            R, Jf = [], []
-            for f in range(e.n_frames):
-                bc = e.frames[f]
-                key = (e.name, f)
-                x0 = self.cache.get(key)
-                if x0 is None:
-                    x0 = initial_positions(e, f, x_prev, bc_prev)
-                else:
-                    x0 = self._start(key, x0, q, sig)
-                x, info = e.scene.solve(bc, x0, model, label=f"{e.name} frame {f}")
-                self.cache[key] = x
-                self._at[key] = (sig, np.array(q, float))
-                x_prev, bc_prev = x, bc
-                R.append(e.residual(f, x))
-                if jacobian:
-                    dp, dx = self._frame_jacobian(e, model, bc, x, vals, return_dx=True)
-                    self._tangent[key] = (sig, np.asarray(dx))
-                    Jf.append(dp)
-            R = np.asarray(R)
-            W = e.weight / sigma ** 2
-            if e.translation_invariant:
-                # variable projection: the best translation for these parameters, in closed form
-                m = np.einsum("fp,fpd->d", W, R) / W.sum()
-                e.offset = e.offset - m
-                R = np.where(e.weight[..., None] > 0, R - m, 0.0)
-                if jacobian:
-                    Jf = np.asarray(Jf)
-                    mJ = np.einsum("fp,fpdq->dq", W, Jf) / W.sum()
-                    Jf = np.where(e.weight[..., None, None] > 0, Jf - mJ, 0.0)
-            sw = np.sqrt(W)[..., None]
-            rs.append((R * sw).ravel())
-            if jacobian:
-                Js.append((np.asarray(Jf) * sw[..., None]).reshape(-1, np.asarray(Jf).shape[-1]))
-        r = np.concatenate(rs)
+        run = lambda e: self._experiment(e, q, vals, sig, jacobian)  # noqa: E731
+        if self.threads > 1 and len(self.experiments) > 1:
+            # experiments are independent (own scene, own frames, own cache keys); the sparse
+            # factorizations, most of a solve's time, release the GIL
+            with ThreadPoolExecutor(min(self.threads, len(self.experiments))) as pool:
+                parts = list(pool.map(run, self.experiments))
+        else:
+            parts = [run(e) for e in self.experiments]
+        r = np.concatenate([p[0] for p in parts])
         if not jacobian:
             return r, None
-        return r, np.concatenate(Js)
+        return r, np.concatenate([p[1] for p in parts])
+
+    def _experiment(self, e, q, vals, sig, jacobian):
+        """One experiment's weighted residuals (and Jacobian rows), its frames solved in order."""
+        model = e.scene.model.with_curves(self.curves, vals)
+        sigma = max(e.noise.get("position_m", 0.0), POSITION_FLOOR)
+        x_prev = bc_prev = None
+        R, Jf = [], []
+        for f in range(e.n_frames):
+            bc = e.frames[f]
+            key = (e.name, f)
+            x0 = self.cache.get(key)
+            if x0 is None:
+                x0 = initial_positions(e, f, x_prev, bc_prev)
+            else:
+                x0 = self._start(key, x0, q, sig)
+            x, info = e.scene.solve(bc, x0, model, label=f"{e.name} frame {f}")
+            self.cache[key] = x
+            self._at[key] = (sig, np.array(q, float))
+            x_prev, bc_prev = x, bc
+            R.append(e.residual(f, x))
+            if jacobian:
+                dp, dx = self._frame_jacobian(e, model, bc, x, vals, return_dx=True)
+                self._tangent[key] = (sig, np.asarray(dx))
+                Jf.append(dp)
+        R = np.asarray(R)
+        W = e.weight / sigma ** 2
+        if e.translation_invariant:
+            # variable projection: the best translation for these parameters, in closed form
+            m = np.einsum("fp,fpd->d", W, R) / W.sum()
+            e.offset = e.offset - m
+            R = np.where(e.weight[..., None] > 0, R - m, 0.0)
+            if jacobian:
+                Jf = np.asarray(Jf)
+                mJ = np.einsum("fp,fpdq->dq", W, Jf) / W.sum()
+                Jf = np.where(e.weight[..., None, None] > 0, Jf - mJ, 0.0)
+        sw = np.sqrt(W)[..., None]
+        r = (R * sw).ravel()
+        if not jacobian:
+            return r, None
+        return r, (np.asarray(Jf) * sw[..., None]).reshape(-1, np.asarray(Jf).shape[-1])
 
     def _frame_jacobian(self, e, model, bc, x, vals, return_dx=False):
         cols = model.basis_gradients(x, curves=self.free)
@@ -151,8 +166,10 @@ class _Memo:
     def get(self, q, jac):
         k = q.tobytes()
         if k != self.key or (jac and self.J is None):
-            if self.budget is not None and self.used >= self.budget:
-                raise BudgetExceeded(f"simulation budget of {self.budget} spent")
+            # IPOPT is stopped between iterations once the budget is spent (_StopWhenSpent); an
+            # iteration's line search may overrun it, but not by twice
+            if self.budget is not None and self.used >= 2 * self.budget:
+                raise BudgetExceeded(f"simulation budget of {self.budget} spent twice over")
             self.used += 1
             try:
                 r, J = self.p.evaluate(q, jacobian=jac)
@@ -216,6 +233,24 @@ def _callbacks(memo, n):
     return Obj()
 
 
+class _StopWhenSpent(ca.Callback):
+    """IPOPT iteration callback: a nonzero return stops IPOPT (User_Requested_Stop) cleanly, where an
+    exception raised in an evaluation would only make it retry (and print each failure)."""
+    def __init__(self, memo, n):
+        ca.Callback.__init__(self)
+        self.memo, self.n = memo, n
+        self.construct("stop_when_spent", {})
+    def get_n_in(self): return ca.nlpsol_n_out()
+    def get_n_out(self): return 1
+    def get_sparsity_in(self, i):
+        name = ca.nlpsol_out(i)
+        return ca.Sparsity.dense(self.n, 1) if name in ("x", "lam_x") else \
+            ca.Sparsity.dense(1, 1) if name == "f" else ca.Sparsity(0, 1)
+    def eval(self, arg):
+        m = self.memo
+        return [1 if m.budget is not None and m.used >= m.budget else 0]
+
+
 def _bounds(problem, q0, span):
     """Box around the start (a factor exp(span) either way) inside the physical bounds: trial points
     far from the data's basin only cost failed simulations."""
@@ -243,6 +278,7 @@ def _ipopt(problem, q0, lb, ub, max_iter, budget=None, wall_time=120.0):
     n = len(q0)
     memo = _Memo(problem, budget)
     obj = _callbacks(memo, n)
+    stop = _StopWhenSpent(memo, n)
     n0 = problem.n_evals
     q = ca.MX.sym("q", n)
     solver = ca.nlpsol("fit", "ipopt", {"x": q, "f": obj(q)},
@@ -250,11 +286,13 @@ def _ipopt(problem, q0, lb, ub, max_iter, budget=None, wall_time=120.0):
                         "ipopt.tol": 1e-6, "ipopt.acceptable_tol": 1e-3, "ipopt.acceptable_iter": 2,
                         "ipopt.acceptable_obj_change_tol": 1e-6, "ipopt.mu_strategy": "adaptive",
                         "ipopt.hessian_approximation": "exact", "ipopt.sb": "yes",
-                        "ipopt.max_wall_time": float(wall_time)})
+                        "ipopt.max_wall_time": float(wall_time), "iteration_callback": stop})
     try:
         sol = solver(x0=q0, lbx=lb, ubx=ub)
         qs = np.asarray(sol["x"]).ravel()
-        stats = solver.stats()
+        stats = dict(solver.stats())
+        if stats.get("return_status") == "User_Requested_Stop":
+            stats["return_status"] = "Simulation_Budget_Spent"
     except RuntimeError:
         if memo.best[1] is None or memo.used < (budget or 0):
             raise
@@ -364,7 +402,10 @@ def fit_stage(problem: Problem, max_knots=3, max_iter=40):
             problem.curves = dict(problem.curves)
             problem.curves[c] = new
             try:
-                q, cost_new, st = optimize(problem, max(10, max_iter // 2), recentre=1, budget=40)
+                # from the current optimum (the new knot changes nothing yet) a local problem:
+                # Levenberg-Marquardt needs few simulations, IPOPT spent its budget of 40 on
+                # rejected line-search trials (Error_In_Step_Computation on bending)
+                q, cost_new, st = _lm(problem, max(10, max_iter // 2), budget=KNOT_BUDGET)
             except SolveError:
                 cost_new = np.inf
             if significant(cost, cost_new, n_obs):
@@ -378,24 +419,90 @@ def fit_stage(problem: Problem, max_knots=3, max_iter=40):
     return cost, history
 
 
-def fit_model(bundles, model_name, divisions=12, max_knots=3, max_iter=40, frame_step=1, progress=True):
-    """Incremental fit of `model_name` to the fitting bundles; returns (result dict, experiments)."""
+KNOT_BUDGET = 15           # simulations per trial control point
+
+
+def _lm(problem, max_iter, budget):
+    from ddsim.wang_fit import gauss_newton       # generic: any problem with pack/unpack/evaluate
+    return gauss_newton(problem, max_iter, budget)
+
+
+def refine_stage(problem: Problem, max_iter=40, budget=20):
+    """The coarse grid's fit (knots and values) polished on the fitting grid: the knots stay, the
+    values move by the discretization difference (a few % in stretch, ~10% in bending). From that
+    close a start, Levenberg-Marquardt converges in a few simulations; IPOPT spent 120 on the
+    bending stage (most on rejected line-search trials) for the same cost."""
+    q, cost, st = _lm(problem, max_iter, budget)
+    log(f"  refined on the fitting grid: cost {cost:.4g} ({st['status']}, {st['iterations']} it)")
+    return cost, [{"knots": {c: problem.curves[c].knots.tolist() for c in problem.free}, "cost": cost, **st,
+                   "refined": True}]
+
+
+def coarse_divisions(divisions, setting=None):
+    """Grid of the multilevel fit's first level (0: none). Default: half the fitting grid's divisions
+    from 20 up (~1/4 of the vertices: the incremental search, with its scale search and trial
+    knots, costs ~1/4 as much there, and only the polish runs on the fine grid)."""
+    if setting is None:
+        return divisions // 2 if divisions >= 20 else 0
+    setting = int(setting)
+    if setting < 0 or (setting and setting >= divisions):
+        raise ValueError(f"fit.coarse_divisions: {setting} must be 0 (off) or below fit.divisions ({divisions})")
+    return setting
+
+
+# stages whose incremental search may run on a coarser grid (multilevel): the membrane strains are
+# nearly uniform, their curves barely depend on the grid. Bending does (the draping boundary layer
+# at the table edge): a 15-division grid's search ends at curves that a 31-division grid cannot
+# even simulate (a bending stiffness falling 270x between control points), so it runs on the fitting grid.
+MULTILEVEL_STAGES = ("stretch", "shear", "membrane")
+
+
+def fit_model(bundles, model_name, divisions=12, max_knots=3, max_iter=40, frame_step=1, progress=True,
+              coarse=None, threads=1, only=None):
+    """Incremental fit of `model_name` to the fitting bundles; returns (result dict, experiments).
+    With `coarse` divisions (see coarse_divisions) the incremental search of MULTILEVEL_STAGES runs
+    on that grid first and is then refined on the fitting grid. `only`: the stages to fit (the
+    others keep their curves)."""
     t0 = time.time()
+    level = coarse_divisions(divisions, coarse)
+    pre = None
+    if level:
+        log(f"{model_name}: incremental fit on a {level}-division grid, refined on {divisions} divisions")
+        pre, coarse_exps, coarse_cache = fit_model(bundles, model_name, level, max_knots, max_iter, frame_step,
+                                                   progress, coarse=0, threads=threads, only=MULTILEVEL_STAGES)
     factory = lambda mesh, warp: build_model(model_name, mesh, warp)  # noqa: E731
-    exps = [build_experiment(b, factory, divisions, frame_step) for b in bundles if b.experiment.get("role", "fit") == "fit"]
+    exps = []
+    for b in bundles:
+        if b.experiment.get("role", "fit") == "fit":
+            div, conform = fitting_grid(b.experiment.get("type"), divisions)
+            exps.append(build_experiment(b, factory, div, frame_step, conform_round=conform))
     curves = {c: StiffnessCurve([0.0]) for c in CURVES}
     values = {k: np.asarray(v, float) for k, v in default_values(model_name).items()}
+    if pre is not None:
+        curves = {c: StiffnessCurve(pre["parameters"][c]["knots"]) for c in CURVES}
+        values = {c: np.asarray(pre["parameters"][c]["values"], float) for c in CURVES}
     stages = []
     cache = {}                      # converged frames, shared so that later solves start from them
+    if pre is not None:
+        cache = _prolonged(coarse_exps, coarse_cache, exps)
     for stage, free, types in STAGES:
-        sel = [e for e in exps if e.type in types]
+        sel = [e for e in exps if e.type in types] if only is None or stage in only else []
         if not sel:
             log(f"{model_name}: no {stage} experiment; {', '.join(free)} kept at defaults")
             stages.append({"stage": stage, "experiments": [], "skipped": True})
             continue
         log(f"{model_name}: stage {stage} on {', '.join(e.name for e in sel)}")
-        p = Problem(sel, curves, values, free, cache)
-        cost, hist = fit_stage(p, max_knots, max_iter)
+        p = Problem(sel, curves, values, free, cache, threads=threads)
+        cost = None
+        if pre is not None and stage in MULTILEVEL_STAGES:
+            try:
+                cost, hist = refine_stage(p, max_iter)
+            except SolveError as err:   # the coarse values do not simulate here: the whole search
+                log(f"  refinement failed ({err}); incremental fit on the fitting grid")
+                p.forget()
+                p.curves, p.values = dict(curves), dict(values)
+        if cost is None:
+            cost, hist = fit_stage(p, max_knots, max_iter)
         p.evaluate(p.pack(), jacobian=False)      # leave the cache at the fitted parameters
         curves, values = p.curves, p.values
         stages.append({"stage": stage, "experiments": [e.name for e in sel], "cost": cost,
@@ -406,7 +513,38 @@ def fit_model(bundles, model_name, divisions=12, max_knots=3, max_iter=40, frame
                   "units": UNITS_SPRING_BEND if (model_name == "spring" and c.startswith("bend")) else UNITS[c]}
               for c in CURVES}
     return {"model": model_name, "parameters": params, "fit_seconds": seconds, "stages": stages,
-            "divisions": divisions}, exps, cache
+            "divisions": divisions, "meta": {"bend_divisions": fitting_grid("drape", divisions)[0],
+                                             **({"multilevel": _multilevel(pre)} if pre else {})}}, exps, cache
+
+
+def _prolonged(coarse_exps, coarse_cache, exps):
+    """The coarse level's converged frames interpolated (linearly, in material coordinates) onto the
+    fitting grid: starts a few Newton steps from equilibrium, where the rest shape may not converge."""
+    from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
+    by_name = {e.name: e for e in coarse_exps}
+    out = {}
+    for e in exps:
+        c = by_name.get(e.name)
+        if c is None or c.n_frames != e.n_frames:
+            continue
+        uv_c, uv = c.scene.model.mesh.uv, e.scene.model.mesh.uv
+        for f in range(e.n_frames):
+            x = coarse_cache.get((e.name, f))
+            if x is None:
+                continue
+            y = LinearNDInterpolator(uv_c, x)(uv)
+            out_of_hull = np.isnan(y).any(axis=1)
+            if out_of_hull.any():
+                y[out_of_hull] = NearestNDInterpolator(uv_c, x)(uv[out_of_hull])
+            out[(e.name, f)] = y
+        e.offset = np.array(c.offset, float)
+    return out
+
+
+def _multilevel(pre):
+    """What the coarse level of a multilevel fit did (for the fit json's meta)."""
+    return {"coarse_divisions": pre["divisions"], "coarse_seconds": pre["fit_seconds"],
+            "coarse_stages": [{k: s[k] for k in ("stage", "cost", "evaluations") if k in s} for s in pre["stages"]]}
 
 
 def model_from_fit(fit, mesh, warp_angle=0.0):
@@ -491,7 +629,7 @@ def references(model_name, problem, chain_q, q_slices, exps_by_curve):
     return ref, bands
 
 
-def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
+def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir, threads=1):
     """`ddsim fit`: fit, sample the posterior, write the fit json, the posterior npz and plots."""
     from ddsim import plots
     from ddsim.cloth.errors import experiment_errors
@@ -504,7 +642,8 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
         raise ValueError(f"no fitting experiment among {', '.join(map(str, bundle_paths))} (experiment.role 'fit')")
     specimen = fitb[0].specimen["name"]
     result, exps, cache = fit_model(fitb, model_name, cfg.get("divisions", 12), cfg.get("max_knots", 3),
-                             cfg.get("max_iter", 40), _frame_step(cfg, fitb))
+                             cfg.get("max_iter", 40), _frame_step(cfg, fitb), coarse=cfg.get("coarse_divisions"),
+                                    threads=threads)
     t_post = time.time()
     curves = {c: StiffnessCurve(result["parameters"][c]["knots"]) for c in CURVES}
     values = {c: np.asarray(result["parameters"][c]["values"]) for c in CURVES}

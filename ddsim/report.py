@@ -49,6 +49,23 @@ def diagnosis_section(path):
     return out
 
 
+def cross_model_section(cross):
+    """Every model family on every kind of data: per cloth specimen (its protocol), each model's mean
+    vertex error over its fitting / held-out experiments (validation.json meta.summary)."""
+    models = sorted({m for _, _, s in cross for m in s})
+    if not cross or "wang" not in models:
+        return []
+    out = ["<h2>Cross-model: mean vertex error, mm (fitting / held out)</h2><p>Miguel et al. 2012 "
+           "(spring, soft_constraints, stvk) and Wang et al. 2011 (wang) on both protocols; see docs/cloth.md."
+           "</p><table><tr><th>specimen</th><th>protocol</th>" + "".join(f"<th>{m}</th>" for m in models) + "</tr>"]
+    for name, protocol, s in cross:
+        out.append(f"<tr><td>{html.escape(name)}</td><td>{html.escape(protocol)}</td>" + "".join(
+            f"<td>{_fmt(s[m]['fit_mm'])} / {_fmt(s[m]['held_out_mm'])}</td>" if m in s else "<td>—</td>"
+            for m in models) + "</tr>")
+    out.append("</table>")
+    return out
+
+
 def run(specimen_dirs, out):
     from ddsim.io import read_fit, read_validation
     outdir = Path(out).resolve().parent
@@ -56,10 +73,12 @@ def run(specimen_dirs, out):
              "<style>body{font-family:sans-serif;max-width:1200px;margin:auto}table{border-collapse:collapse}"
              "td,th{border:1px solid #ccc;padding:3px 8px;font-size:13px}img{max-width:100%;margin:4px}</style>",
              "<h1>ddsim report</h1>"]
-    summary = []
+    summary, cross = [], []
     for d in map(Path, specimen_dirs):
         v = read_validation(d / "validation.json")
         name = v["specimen"]
+        if "summary" in v.get("meta", {}):
+            cross.append((name, v["meta"].get("protocol", ""), v["meta"]["summary"]))
         parts.append(f"<h2 id='{html.escape(name)}'>{html.escape(name)}</h2>")
         models = sorted({r["model"] for r in v["rows"]})
         exps = list(dict.fromkeys(r["experiment"] for r in v["rows"]))
@@ -100,5 +119,6 @@ def run(specimen_dirs, out):
     head += [f"<tr><td><a href='#{html.escape(n)}'>{html.escape(n)}</a></td><td>{_fmt(b)}</td><td>{_fmt(e)}</td></tr>"
              for n, b, e in summary]
     head.append("</table><p>Published errors of Wang et al. 2011 on real cloth: 0.89-3.24 mm.</p>")
+    head += cross_model_section(cross)
     parts[3:3] = head
     atomic_write_text(out, "\n".join(parts))

@@ -9,14 +9,35 @@ import numpy as np
 
 from ddsim import plots
 from ddsim.cloth.errors import experiment_errors
-from ddsim.cloth.experiment import build_experiment
+from ddsim.cloth.experiment import WANG_TYPES, build_experiment, fitting_grid
 from ddsim.fit import model_from_fit
 
-COLORS = {"spring": "C1", "soft_constraints": "C2", "stvk": "C0"}
+COLORS = {"spring": "C1", "soft_constraints": "C2", "stvk": "C0", "wang": "C3"}
 
 
 def log(msg):
     print(f"[validate] {msg}", file=sys.stderr, flush=True)
+
+
+def fit_grid(fit, exp_type):
+    """(divisions, conform_round) of the grid the fit used for this experiment type (its fitter's
+    fitting_grid; the wang fitter conforms every grid to round clips): a held-out test on another
+    grid would add that discretization's error to the model's."""
+    div, conform = fitting_grid(exp_type, int(fit.get("divisions", 12)), fit.get("meta", {}).get("bend_divisions"))
+    return div, conform or fit["model"] == "wang"
+
+
+def summary(rows):
+    """Per model: mean of the mean vertex errors (mm) over its fitting and its held-out experiments
+    (None where a simulation failed or there is no such experiment): the cross-model table."""
+    out = {}
+    for m in dict.fromkeys(r["model"] for r in rows):
+        cell = {}
+        for key, held in (("fit_mm", False), ("held_out_mm", True)):
+            v = [r["mean_vertex_error_mm"] for r in rows if r["model"] == m and r["held_out"] == held]
+            cell[key] = float(np.mean(v)) if v and None not in v else None
+        out[m] = cell
+    return out
 
 
 def run(fit_paths, bundle_paths, out, plots_dir):
@@ -27,8 +48,9 @@ def run(fit_paths, bundle_paths, out, plots_dir):
     rows, sims = [], {}
     for fit in fits:
         for b in bundles:
-            exp = build_experiment(b, lambda mesh, warp, fit=fit: model_from_fit(fit, mesh, warp),
-                                   int(fit.get("divisions", 12)))
+            div, conform = fit_grid(fit, b.experiment.get("type"))
+            exp = build_experiment(b, lambda mesh, warp, fit=fit: model_from_fit(fit, mesh, warp), div,
+                                   conform_round=conform)
             log(f"{fit['model']} on {exp.name}")
             err, xs = experiment_errors(exp, exp.scene.model)
             rows.append({"model": fit["model"], "experiment": exp.name, "held_out": exp.role != "fit",
@@ -37,7 +59,9 @@ def run(fit_paths, bundle_paths, out, plots_dir):
             if "failed" in err:
                 rows[-1]["failed"] = err["failed"]
             sims[(fit["model"], exp.name)] = (exp, xs)
-    doc = {"specimen": specimen, "kind": bundles[0].specimen.get("kind", "cloth"), "rows": rows}
+    types = {b.experiment.get("type") for b in bundles}
+    doc = {"specimen": specimen, "kind": bundles[0].specimen.get("kind", "cloth"), "rows": rows,
+           "meta": {"protocol": "wang2011" if types & set(WANG_TYPES) else "miguel2012", "summary": summary(rows)}}
     write_validation(out, doc)
     _plots(plots_dir, specimen, bundles, fits, rows, sims)
     return doc
@@ -149,5 +173,11 @@ def _error_map(plots_dir, specimen, name, got, b):
     k = exp.scene.driven[0] if exp.scene.driven else None
     f = int(np.argmax([np.linalg.norm(bc.forces[k]) for bc in exp.frames])) if k is not None else exp.n_frames - 1
     err = {m: vertex_errors(e, xs)[f] * 1e3 for m, (e, xs) in got.items()}
+    uv, tris = b.rest_uv, b.triangles
+    if b.tracked is None:            # 2D markers (Wang protocol): the errors are per marker
+        from scipy.spatial import Delaunay
+        uv = np.asarray(b.markers.rest_uv)
+        tris = Delaunay(uv).simplices
     plots.error_map(os.path.join(plots_dir, f"{name}_error_map.png"),
-                    f"{specimen} {name}: vertex error at the largest load", b.rest_uv, b.triangles, err)
+                    f"{specimen} {name}: {'marker' if b.tracked is None else 'vertex'} error at the largest load",
+                    uv, tris, err)

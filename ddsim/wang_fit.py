@@ -29,12 +29,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from ddsim.cloth import wang as W
-from ddsim.cloth.experiment import build_experiment
+from ddsim.cloth.experiment import build_experiment, fitting_grid
 from ddsim.fit import Problem, _frame_step, optimize, scale_search, strain_range
 
 PRIOR_SD = 0.7            # log: neighbouring entries differ by about a factor 2
 RIDGE_SD = 3.0            # log: every entry within a factor 20 of the start (makes the prior proper)
 STABILITY_WEIGHT = 10.0   # residual per N/m of negative tangent eigenvalue
+MOMENT_WEIGHT = 100.0     # residual per unit of negative bending tangent, relative to the curve's mean
 DETERMINED_SD = 0.1       # log: an entry the data determine to about 10 %
 BENDING_TYPES = ("bend", "drape")   # Miguel's table-edge bend, Wang's drape
 PROBES = ("stretch_warp", "stretch_weft", "shear", "bend_warp", "bend_weft")
@@ -42,6 +43,11 @@ PROBES = ("stretch_warp", "stretch_weft", "shear", "bend_warp", "bend_weft")
 
 def log(msg):
     print(f"[fit wang] {msg}", file=sys.stderr, flush=True)
+
+
+def grid_divisions(exp_type, divisions, bend_divisions):
+    """Fitting-grid divisions of an experiment type (the wang fit conforms every grid to round clips)."""
+    return fitting_grid(exp_type, divisions, bend_divisions)[0]
 
 
 def entry_labels(curves, names):
@@ -96,6 +102,7 @@ class WangProblem(Problem):
     """ddsim.fit.Problem with the prior and stability rows appended to the residuals."""
     prior: tuple = None                   # (A, b)
     states: np.ndarray = None             # stability states (membrane stage)
+    monotone: bool = False                # bending stage: penalize a moment falling with the curvature
 
     def extra(self, q, jacobian):
         A, b = self.prior
@@ -111,12 +118,44 @@ class WangProblem(Problem):
             # columns in the order of self.free (the four components, each its grid's entries)
             d = np.concatenate([(dlam[:, k] * T[k][None]) for k in range(4)], axis=1)    # d lam / d log T
             Js.append(-s * np.where(bad[:, None], d, 0.0))
+        elif self.monotone and any(self.curves[c].n > 1 for c in self.free):   # bending: monotone moments
+            vals, col = self.unpack(q), 0
+            for c in self.free:
+                k, n = vals[c], self.curves[c].n
+                M = moment_tangent(self.curves[c].knots)
+                if len(M):
+                    t = M @ k
+                    w = np.sqrt(MOMENT_WEIGHT) / float(np.mean(k))     # scale held constant in the Jacobian
+                    bad = t < 0
+                    rs.append(w * np.where(bad, -t, 0.0))
+                    Jc = np.zeros((len(M), len(q)))
+                    Jc[:, col:col + n] = -w * np.where(bad[:, None], M * k[None, :], 0.0)
+                    Js.append(Jc)
+                col += n
         return np.concatenate(rs), (np.vstack(Js) if jacobian else None)
 
     def evaluate(self, q, jacobian=True):
         r, J = super().evaluate(q, jacobian)
         re, Je = self.extra(q, jacobian)
         return np.concatenate([r, re]), (np.vstack([J, Je]) if jacobian else None)
+
+
+def moment_tangent(knots):
+    """M (2(n-1), n) with M k = d(k(kappa) kappa)/dkappa at both ends of every knot interval, for a
+    curve k piecewise linear in the curvature (constant beyond the last knot, where the tangent is
+    k_n > 0): the bending tangent is linear in the entries, and >= 0 everywhere iff M k >= 0.
+    A negative one (a moment falling with the curvature) makes the hinge energy non-convex: two
+    equilibria for one load, and a fit on one branch that a validation from rest does not reach."""
+    kn = np.asarray(knots, float)
+    rows = []
+    for j in range(len(kn) - 1):
+        d = kn[j + 1] - kn[j]
+        for at in (kn[j], kn[j + 1]):        # k_j + (k_j+1 - k_j) / d * (at - kn_j) + at * slope
+            r = np.zeros(len(kn))
+            r[j] = 1.0 - (at - kn[j]) / d - at / d
+            r[j + 1] = (at - kn[j]) / d + at / d
+            rows.append(r)
+    return np.array(rows).reshape(-1, len(kn))
 
 
 def stages_of(exps, curves):
@@ -237,10 +276,12 @@ def fit_wang(bundles, cfg, curves=None, progress=True):
     factory = lambda mesh, warp: W.build_wang(mesh, warp, curves, values)  # noqa: E731
     # the grid conforms to the small clips (a vertex at each clip's centre: a coarse grid would move
     # their loads by up to half a cell)
-    # and the bending tests get a finer grid (default twice as fine): a drape's curvature varies over
-    # the first few cm of overhang, where a cell of the membrane grid would be one hinge
-    bend_div = int(cfg.get("bend_divisions", 2 * divisions))
-    exps = [build_experiment(b, factory, bend_div if b.experiment.get("type") in BENDING_TYPES else divisions,
+    # and the 200 mm drape strips a finer grid (default twice as fine): a drape's curvature varies over
+    # the first few cm of overhang, where a cell of the membrane grid would be one hinge. The grids are
+    # those of the Miguel fitter (ddsim.cloth.experiment.fitting_grid), so that both families are
+    # compared on one discretization (Miguel's 100 mm bend sample keeps `divisions`)
+    bend_div = fitting_grid("drape", divisions, cfg.get("bend_divisions"))[0]
+    exps = [build_experiment(b, factory, grid_divisions(b.experiment.get("type"), divisions, bend_div),
                              _frame_step(cfg, bundles), conform_round=True) for b in bundles
             if b.experiment.get("role", "fit") == "fit"]
     states = W.stability_states(float(cfg.get("stability_strain", 0.1)))
@@ -268,7 +309,8 @@ def fit_wang(bundles, cfg, curves=None, progress=True):
                 e.scene.model = e.scene.model.with_curves(cur, values)
             q_ref = np.concatenate([np.log(np.full(lev[c].n, float(np.exp(np.mean(np.log(start[c])))))) for c in free])
             p = WangProblem(use, dict(cur), values, free, cache, prior=prior_rows(cur, free, q_ref),
-                            states=states if stage == "membrane" else None)
+                            states=states if stage == "membrane" else None,
+                            monotone=bool(cfg.get("monotone_bending", False)))
             factor = scale_search(p)[0] if prev is None else 1.0
             # later levels start at the previous optimum: one box about it is enough (a coupling going
             # to its physical floor would otherwise re-centre the box again and again)
@@ -292,7 +334,9 @@ def fit_wang(bundles, cfg, curves=None, progress=True):
                        "min_tangent_eigenvalue_N_m": float(lam)})
     params = parameters(cur, values)
     return ({"model": "wang", "parameters": params, "fit_seconds": time.time() - t0, "stages": stages,
-             "divisions": divisions, "meta": {"bend_divisions": bend_div}}, exps, cache, problems)
+             "divisions": divisions,
+             "meta": {"bend_divisions": bend_div, "monotone_bending": bool(cfg.get("monotone_bending", False))}},
+            exps, cache, problems)
 
 
 def parameters(curves, values):
@@ -447,7 +491,7 @@ def discretization_shift(p, bundles, cfg, divisions, factor=1.5):
     factory = lambda mesh, warp: W.build_wang(mesh, warp, curves, values)  # noqa: E731
     fine = [build_experiment(by_name[e.name], factory, int(round(factor * divisions[e.name])),
                              _frame_step(cfg, bundles), conform_round=True) for e in p.experiments]
-    pf = WangProblem(fine, curves, values, p.free, {}, prior=p.prior, states=p.states)
+    pf = WangProblem(fine, curves, values, p.free, {}, prior=p.prior, states=p.states, monotone=p.monotone)
     r, J = pf.evaluate(p.pack(), True)
     A = J.T @ J
     d = -np.linalg.solve(A + 1e-12 * np.trace(A) / len(A) * np.eye(len(A)), J.T @ r)
@@ -489,7 +533,7 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
         post = gaussian_posterior(frames, len(sel), nq, noise["force_rel"], noise["force_offset_N"],
                                   p.extra(q0, True), sig, at_step=linear)
         if pc.get("discretization_check", True):
-            divs = {e.name: (result["meta"]["bend_divisions"] if e.type in BENDING_TYPES else result["divisions"])
+            divs = {e.name: grid_divisions(e.type, result["divisions"], result["meta"]["bend_divisions"])
                     for e in sel}
             bias = discretization_shift(p, fitb, cfg, divs)
             post["cov"][:nq, :nq] += np.outer(bias, bias)

@@ -23,5 +23,5 @@ rule fit:
         "../envs/mechanics.yaml"
     shell:
         "ddsim fit --model {wildcards.model} --fit-config {params.fit_config:q} "
-        "--out {output.fit:q} --posterior {output.posterior:q} --plots {params.plots:q} {params.tets} "
+        "--out {output.fit:q} --posterior {output.posterior:q} --plots {params.plots:q} {params.tets} --threads {threads} "
         "{input.bundles:q} > {log:q} 2>&1"

@@ -121,3 +121,36 @@ def test_fit_from_sparse_markers_with_gaps(tmp_path):
         t = float(truth[c](np.array([r["at"]]))[0])
         print(f"{c}: fit {r['fit']:.1f} truth {t:.1f}")
         assert abs(r["fit"] - t) <= 0.02 * t
+
+
+def test_threads_and_multilevel(tmp_path):
+    """Experiments simulated in two threads give the serial residuals and Jacobian bit for bit; the
+    multilevel fit (incremental on a coarse grid, refined on the fitting grid) ends at the fine
+    grid's optimum: its cost is no worse than the direct fit's and its curve agrees within 2%."""
+    from ddsim.fit import Problem, fit_model
+    from ddsim.io import read_bundle
+    w = world({"synthetic": "stvk_nonlinear"}, seed=23, divisions=12, frames=3)
+    bundles = [read_bundle(p) for p in capture_all(tmp_path, w)]
+    direct, exps, cache = fit_model(bundles, "stvk", divisions=8, max_knots=2, progress=False)
+    from ddsim.cloth.curves import StiffnessCurve
+    curves = {c: StiffnessCurve(v["knots"]) for c, v in direct["parameters"].items()}
+    values = {c: np.asarray(v["values"]) for c, v in direct["parameters"].items()}
+    sel = [e for e in exps if e.type == "stretch"]
+    one = Problem(sel, curves, values, ("stretch_warp", "stretch_weft"), dict(cache))
+    two = Problem(sel, curves, values, ("stretch_warp", "stretch_weft"), dict(cache), threads=2)
+    q = one.pack() + 0.05
+    offsets = [np.copy(e.offset) for e in sel]        # the evaluation moves them (variable projection)
+    r1, J1 = one.evaluate(q)
+    for e, o in zip(sel, offsets):
+        e.offset = o
+    r2, J2 = two.evaluate(q)
+    assert np.array_equal(r1, r2) and np.array_equal(J1, J2)
+    multi, _, _ = fit_model(bundles, "stvk", divisions=8, max_knots=2, progress=False, coarse=4, threads=2)
+    assert multi["meta"]["multilevel"]["coarse_divisions"] == 4
+    c_direct, c_multi = direct["stages"][0]["cost"], multi["stages"][0]["cost"]
+    print(f"stretch cost: direct {c_direct:.5g}, multilevel {c_multi:.5g}")
+    assert c_multi <= 1.02 * c_direct
+    for c in ("stretch_warp", "stretch_weft"):
+        for s in (0.01, 0.03):
+            kd, km = fitted_K(direct, c, s), fitted_K(multi, c, s)
+            assert abs(km - kd) <= 0.02 * kd, (c, s, kd, km)

@@ -174,3 +174,31 @@ def test_sandwich_covers_where_the_error_is_correlated_within_a_test():
     assert 0.72 <= cm <= 0.90 and 0.72 <= cs <= 0.90 and 0.85 < r < 1.15, (cm, cs, r)     # 0.81 = 0.9^2 (two entries)
     cm, cs, r = coverage(3.0)
     assert cm < 0.5 and 0.68 <= cs <= 0.92 and r > 2, (cm, cs, r)
+
+
+def test_moment_tangent_rows_are_the_bending_tangent_and_the_penalty_is_active_only_below_zero():
+    """moment_tangent: M k = d(k(kappa) kappa)/dkappa at both ends of each knot interval (finite
+    differences); WangProblem's bending rows vanish for a monotone moment and push a falling one up."""
+    from ddsim.cloth.curves import StiffnessCurve
+    from ddsim.wang_fit import MOMENT_WEIGHT, WangProblem, moment_tangent
+    kn = [0.0, 15.0, 30.0, 45.0, 60.0]
+    k = np.array([4.4e-7, 1.6e-5, 1.0e-6, 2.6e-5, 1.1e-6])      # a fitted curve with falling moments
+    M = moment_tangent(kn)
+    h = 1e-6
+    fd = [(np.interp(a + s * h, kn, k) * (a + s * h) - np.interp(a, kn, k) * a) / (s * h)
+          for j in range(len(kn) - 1) for a, s in ((kn[j], 1.0), (kn[j + 1], -1.0))]
+    assert np.allclose(M @ k, fd, rtol=1e-6, atol=1e-12)
+    curves = {"bend_0": StiffnessCurve(kn)}
+    q = np.log(k)
+    p = WangProblem([], curves, {"bend_0": k}, ("bend_0",), {}, prior=(np.zeros((0, 5)), np.zeros(0)),
+                    monotone=True)
+    off = WangProblem([], curves, {"bend_0": k}, ("bend_0",), {}, prior=(np.zeros((0, 5)), np.zeros(0)))
+    assert off.extra(np.log(k), False)[0].size == 0                 # off by default (fit config monotone_bending)
+    r, J = p.extra(q, True)
+    bad = M @ k < 0
+    assert np.allclose(r, np.sqrt(MOMENT_WEIGHT) / k.mean() * np.where(bad, -(M @ k), 0.0))
+    dq = 1e-7 * np.random.default_rng(1).standard_normal(5)       # Jacobian in log entries, scale fixed
+    r2, _ = p.extra(q + dq, False)
+    assert np.allclose(r2 * np.mean(np.exp(q + dq)) / k.mean() - r, J @ dq, rtol=1e-3, atol=1e-9)
+    flat = np.full(5, 3e-6)                                        # constant stiffness: moment rises
+    assert not np.any(p.extra(np.log(flat), False)[0])

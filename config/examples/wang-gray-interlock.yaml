@@ -6,7 +6,7 @@
 #       results/wang-gray-interlock/measured/biaxial_45
 # SI units (m, N, s, kg). See docs/cloth.md "The Wang et al. 2011 protocol".
 seed: 2012
-models: [stvk]          # placeholder until the Wang fitter (ddsim/wang_fit.py) is wired in
+models: [wang, stvk]    # both families on the same tests (docs/cloth.md, Cross-model)
 
 wang_experiments:
   biaxial_0:  {type: biaxial, bias_deg: 0, role: fit}

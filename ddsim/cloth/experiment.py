@@ -56,6 +56,20 @@ class Experiment:
         return np.where(self.weight[f][:, None] > 0, r, 0.0)
 
 
+# the test types of the Wang et al. 2011 protocol (notes sec. 3.5; rig/virtual/wang_protocol.py)
+WANG_TYPES = ("biaxial", "drape")
+
+
+def fitting_grid(exp_type, divisions: int, drape_divisions: int | None = None, conform_round: bool = False):
+    """(divisions, conform_round) of an experiment's fitting grid, the same for every model family: a
+    Wang-protocol test conforms to its small round clips (a 40 mm cell would move their loads), and
+    its 200 mm drape strip takes `drape_divisions` (default 2 x divisions: the cell of a 100 mm
+    Miguel sample at `divisions`)."""
+    if exp_type == "drape":
+        return int(drape_divisions or 2 * divisions), True
+    return int(divisions), conform_round or exp_type in WANG_TYPES
+
+
 def fitting_mesh(bundle, divisions: int, conform_round: bool = False) -> ClothMesh:
     """A grid over the bounding box of the bundle's rest mesh, `divisions` on the longer side, with
     grid lines on the inner edges of the bar clips so that the clamped strip is the measured one, and
