@@ -93,7 +93,7 @@ def run(specimen_dirs, out):
         parts.append("</table>")
         best = v.get("best_model")
         held = [cell[(best, e)]["mean_vertex_error_mm"] for e in exps if best and cell[(best, e)]["held_out"]]
-        summary.append((name, best, sum(held) / len(held) if held else None))
+        summary.append((name, best, sum(held) / len(held) if held and None not in held else None))
         parts.append(f"<p>Best model on held-out experiments: <b>{html.escape(str(best))}</b></p>")
         parts.append("<h3>Fits</h3><table><tr><th>model</th><th>fit time (s)</th><th>stiffness at reference strain"
                      " (90% credible interval)</th></tr>")

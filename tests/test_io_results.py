@@ -97,6 +97,21 @@ def test_validation_round_trip_and_best_model(tmp_path):
     assert doc["rows"][3]["force_rms_N"] is None and doc["rows"][0]["held_out"] is False
 
 
+def test_validation_row_of_a_failed_simulation(tmp_path):
+    """A model whose simulation of a held-out experiment failed is written (errors null, `failed`
+    says why) and is never the best model; null errors without `failed` are refused."""
+    doc = validation_doc()
+    doc["rows"][2].update(mean_vertex_error_mm=None, max_vertex_error_mm=None, force_rms_N=None,
+                          failed="corner_pull_1 frame 3: Newton did not converge")
+    write_validation(tmp_path / "validation.json", doc)
+    back = read_validation(tmp_path / "validation.json")
+    assert back["best_model"] == "spring" and back["rows"][2]["failed"].startswith("corner_pull_1")
+    del doc["rows"][2]["failed"]
+    with pytest.raises(FormatError) as e:
+        write_validation(tmp_path / "v2.json", doc)
+    assert "rows[2].mean_vertex_error_mm" in str(e.value)
+
+
 @pytest.mark.parametrize("change, fragment", [
     (lambda d: d["rows"][0].update(held_out="yes"), "rows[0].held_out: 'yes' is not of type 'boolean'"),
     (lambda d: d["rows"][1].pop("fit_seconds"), "rows[1].fit_seconds: missing field"),

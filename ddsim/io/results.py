@@ -19,6 +19,8 @@ def _tagged(doc: dict, fmt: str) -> dict:
 
 
 def _check_errors(errors: dict, where: str, label) -> None:
+    if errors["mean_vertex_error_mm"] is None or errors["max_vertex_error_mm"] is None:
+        return                                   # a failed simulation (validation rows[].failed)
     if errors["max_vertex_error_mm"] < errors["mean_vertex_error_mm"]:
         raise FormatError(label, f"{where}.max_vertex_error_mm",
                           f"{errors['max_vertex_error_mm']} is below mean_vertex_error_mm "
@@ -110,11 +112,12 @@ def read_fit(path) -> dict:
 # --- validation json -----------------------------------------------------------------
 
 def model_scores(rows) -> dict[str, float]:
-    """Per model, the mean of mean_vertex_error_mm over its held-out rows."""
+    """Per model, the mean of mean_vertex_error_mm over its held-out rows (inf when one failed)."""
     per: dict[str, list[float]] = {}
     for r in rows:
         if r["held_out"]:
-            per.setdefault(r["model"], []).append(r["mean_vertex_error_mm"])
+            v = r["mean_vertex_error_mm"]
+            per.setdefault(r["model"], []).append(float("inf") if v is None else v)
     return {m: sum(v) / len(v) for m, v in per.items()}
 
 
