@@ -2,7 +2,7 @@
 2 cores) and how it splits across the baseline and the candidates; with --causes, the detection
 rate over seeds for each hidden cause (and the null).
 
-    .venv/bin/python bench/bench_diagnose.py [--causes all|hysteresis,...] [--seeds 3] [--null 10]
+    .venv/bin/python bench/bench_diagnose.py [--causes all|hysteresis,...] [--seeds 3] [--null 10] [--two 3]
 """
 from __future__ import annotations
 
@@ -46,6 +46,7 @@ def main():
     ap.add_argument("--causes", default="", help="comma list or 'all': detection rate per cause")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--null", type=int, default=0, help="null datasets (no effect)")
+    ap.add_argument("--two", type=int, default=0, help="datasets with anisotropy + hysteresis hidden together")
     ap.add_argument("--divisions", type=int, default=8, help="fitting grid")
     ap.add_argument("--world", type=int, default=16, help="world mesh divisions")
     a = ap.parse_args()
@@ -87,9 +88,18 @@ def main():
             d, _ = diagnose(dataset(tmp / f"null{s}", 500 + s, [], names, a.world), cfg)
             null_hits += bool(d["findings"])
             print(f"  null seed {s}: {d['result']}")
+        two_hits = 0
+        for s in range(a.two):
+            effs = [draw_effect("anisotropy", 2000 + s), draw_effect("hysteresis", 3000 + s)]
+            d, _ = diagnose(dataset(tmp / f"two{s}", 700 + s, effs, ["stretch_warp", "stretch_weft"], a.world), cfg)
+            found = [(f["cause"], round(f["gain"], 2)) for f in d["findings"]]
+            two_hits += {"anisotropy", "hysteresis"} <= {f[0] for f in found}
+            print(f"  two effects seed {s} ({[round(e['magnitude'], 3) for e in effs]}): found {found}")
         print("\ncause                  named first with gain >= 30%")
         for cause, hits in rows:
             print(f"{cause:22s} {hits}/{a.seeds}")
+        if a.two:
+            print(f"anisotropy + hysteresis: both found in {two_hits}/{a.two}")
         if a.null:
             print(f"null: {null_hits}/{a.null} datasets report a finding (goal: at most 1 of 10)")
         print(json.dumps({"full_seconds": doc["seconds"]}))

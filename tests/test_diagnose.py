@@ -91,9 +91,7 @@ def run(tmp_path_factory):
 
 
 # cause -> reason, for a cause known to fall short (issue 3 stays open)
-WEAK = {"strain_stiffening": "the added control points remove only ~17% of the model error on the CI specimen "
-                             "(39% on a 12-division world): a quadratic stiffening over the force-controlled range "
-                             "is nearly fitted by the linear curve"}
+WEAK = {}
 
 
 @pytest.mark.slow
@@ -126,9 +124,6 @@ def test_null_datasets_report_nothing(run):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="anisotropy + hysteresis: round 1 names rate_dependence (a viscous loop mimics the "
-                          "friction loop when the isotropic baseline is also wrong); known, issue 3 open",
-                   strict=False)
 def test_two_effects_are_both_found(run):
     _, specs, docs = run
     found = {f["cause"] for f in docs["two-effects"]["findings"]}

@@ -48,8 +48,22 @@ def settings(cfg):
 
 # --- data ---------------------------------------------------------------------------------------
 
-def frame_step(n_frames, wanted):
-    return 1 if not wanted or wanted >= n_frames else max(1, int(np.ceil((n_frames - 1) / (wanted - 1))))
+def frame_choice(n_frames, wanted):
+    """`wanted` frames spread evenly over the experiment, first and last included. A fixed step
+    (every 2nd of 15) keeps only 8 and misses every peak and one hold frame of the rate protocol:
+    the load levels that tell stiffening from a linear curve and creep from friction."""
+    if not wanted or wanted >= n_frames:
+        return np.arange(n_frames)
+    return np.unique(np.round(np.linspace(0, n_frames - 1, max(int(wanted), 2))).astype(int))
+
+
+def take_frames(e, fids):
+    """The experiment `e` restricted to its frames `fids` (indices into e's frames)."""
+    from dataclasses import replace
+    cords = {k: [(t[fids], d[fids]) for t, d in v] for k, v in e.cords.items()}
+    return replace(e, frames=[e.frames[i] for i in fids], obs=e.obs[fids], weight=e.weight[fids],
+                   time=e.time[fids], labels=[e.labels[i] for i in fids], cords=cords,
+                   frame_ids=np.asarray(e.frame_ids)[fids])
 
 
 def prepare(bundles, opts):
@@ -58,8 +72,8 @@ def prepare(bundles, opts):
     for b in bundles:
         if b.experiment.get("role", "fit") != "fit":
             continue
-        e = build_experiment(b, lambda mesh, warp: build_model(base, mesh, warp), opts["divisions"],
-                             frame_step(b.n_frames, opts["frames_per_experiment"]))
+        e = build_experiment(b, lambda mesh, warp: build_model(base, mesh, warp), opts["divisions"], 1)
+        e = take_frames(e, frame_choice(e.n_frames, opts["frames_per_experiment"]))
         exps.append(e)
         streams[e.name] = streams_for(e, b)
     return Data(exps, streams), repairs
@@ -263,10 +277,18 @@ def heldout(data, spec, opts, weights, fold_of, label):
             R = evt.per_exp[e.name]
             W = np.where(e.weight > 0, e.weight, 0.0) * weights[e.name]
             for f in np.flatnonzero(test[e.name]):
-                z = np.nan_to_num(R[f]) / sigma(e)
-                # (sse, its expectation from the noise alone: sum of weights x coordinates)
-                per_frame.append((e.name, int(f), float(np.sum(W[f] * np.sum(z ** 2, -1))),
-                                  float(np.sum(W[f]) * R.shape[-1])))
+                z = np.nan_to_num(R[f]) / sigma(e) * np.sqrt(W[f])[:, None]
+                C = swing_columns(data, fitted, evt, e, f)
+                k = 0
+                if C is not None:
+                    C = (C * (np.sqrt(W[f])[:, None] / sigma(e))[..., None]).reshape(z.size, -1)
+                    u, sv, _ = np.linalg.svd(C, full_matrices=False)
+                    u = u[:, sv > 1e-9 * max(sv.max(initial=0.0), 1e-300)]
+                    z = z.ravel() - u @ (u.T @ z.ravel())
+                    k = u.shape[1]
+                # (sse, its expectation from the noise alone: sum of weights x coordinates, less the
+                # swing directions projected out)
+                per_frame.append((e.name, int(f), float(np.sum(z ** 2)), float(np.sum(W[f]) * R.shape[-1] - k)))
                 keep = W[f] >= 0.5
                 d = np.linalg.norm(np.nan_to_num(R[f]), axis=-1)[keep & (e.weight[f] > 0)]
                 dists.setdefault(e.name, []).append(d)
@@ -274,6 +296,33 @@ def heldout(data, spec, opts, weights, fold_of, label):
             forces.setdefault(n, []).extend(v)
     return {"frames": per_frame, "dist": {n: np.concatenate(v) for n, v in dists.items()},
             "force": {n: np.asarray(v) for n, v in forces.items()}, "seconds": time.time() - t0}
+
+
+def swing_columns(data, spec, ev, e, f):
+    """(P, d, 2 per cord) response of the observed points to a unit force across each cord at frame
+    f (linearized at the simulated state). A cord's direction is a measured input, off by a
+    fraction of a degree per frame that the bundle does not state; out of its plane the sample
+    hangs like a pendulum (stiffness ~ tension / length), so that error swings the whole sample
+    (0.5 mm at the clip for 0.3 degrees on a 10 cm strip) and no cause explains it. The held-out
+    error is taken orthogonal to these directions, frame by frame. None without force-driven clips."""
+    from ddsim.diagnose.model import Extended, frame_bc
+    sc = e.scene
+    if not sc.translating or e.name not in ev.sims:
+        return None
+    st = data.streams[e.name]
+    x = ev.sims[e.name].xs[f]
+    bc = frame_bc(e, st, f, spec)
+    lu = factorize(sc.reduced_hessian(x, bc, Extended(scaled_model(sc.model, spec), spec, h=float(st.dahl[f]))))
+    cols = []
+    for k in sc.translating:
+        F = np.asarray(bc.forces[k], float)
+        if np.linalg.norm(F) <= 0 or k not in e.cords or (sc.frame is not None and k == sc.frame.loaded):
+            continue                    # (a picture frame's loaded bar moves along its pin path only)
+        u, _, _ = np.linalg.svd(np.eye(3) - np.outer(F, F) / (F @ F))
+        dx = np.asarray(sc.B @ lu.solve(sc.force_columns(k) @ u[:, :2])).reshape(len(x), -1)
+        dp = (e.S @ dx).reshape(e.S.shape[0], 3, -1)
+        cols.append(np.einsum("dk,pkq->pdq", e.proj[1], dp) if e.proj is not None else dp)
+    return np.concatenate(cols, -1) if cols else None
 
 
 def force_errors(data, spec, ev, test):
@@ -363,6 +412,103 @@ def bic(cost, n_obs, k):
 
 # --- the loop -----------------------------------------------------------------------------------
 
+def run_round(ctx, spec, current_cv, done):
+    """One round: screen every cause not in the model, fit the significant ones (best first, at most
+    max_candidates) and compare them held out. Returns the screening rows and per tested cause
+    (gain if kept else -inf, cause, fitted spec, its held-out result, row)."""
+    data, opts, weights, fold_of, rng, n_obs = ctx
+    ev_cur = evaluate(data, spec, data.masks(), weights)
+    rows, exts = screen(data, spec, ev_cur, weights, opts, done)
+    alpha = float(opts["alpha"])
+    tested = [r for r in rows if r["p_value"] < alpha][: int(opts["max_candidates"])]
+    log("screen: " + ", ".join(f"{r['cause']} {r['statistic']:.1f}/{r['dof']} (p={r['p_value']:.2g})" for r in rows))
+    results = []
+    for r in tested:
+        res = test_candidate(ctx, spec, ev_cur, current_cv, exts[r["cause"]], r)
+        if res is not None:
+            results.append(res)
+    return rows, results
+
+
+def test_candidate(ctx, spec, ev_cur, current_cv, ext, r):
+    """Fit the extension `ext` of `spec`, cross-validate it and decide whether the cause is kept
+    (gain, z, BIC); the evidence goes into the screening row `r`."""
+    data, opts, weights, fold_of, rng, n_obs = ctx
+    cause, t0 = r["cause"], time.time()
+    try:
+        fitted, cost_ext, _, _ = refit(data, ext, data.masks(), opts, weights=weights, robust=False)
+    except RuntimeError as err:
+        log(f"  {cause}: fit failed ({err})")
+        return None
+    cv = heldout(data, fitted, opts, weights, fold_of, cause)
+    if cv is None or current_cv is None:
+        return None
+    cmp = compare(current_cv, cv, opts, rng)
+    cost_cur = float(ev_cur.r @ ev_cur.r)
+    ev_bic = {"bic_before": bic(cost_cur, n_obs, len(spec.pack())),
+              "bic_after": bic(cost_ext, n_obs, len(fitted.pack()))}
+    ok = _kept(cmp, ev_bic, opts)
+    r.update({"tested": True, "heldout": cmp, **ev_bic, "significant": bool(ok), "threshold_p": float(opts["alpha"]),
+              "fit_seconds": time.time() - t0})
+    log(f"  {cause}: held-out {cmp['before_mm']:.3f} -> {cmp['after_mm']:.3f} mm (gain {cmp['gain']:.1%} of the "
+        f"model error, {cmp['gain_rms']:.1%} RMS, z {cmp['z']:.1f}), BIC {ev_bic['bic_before']:.1f} -> "
+        f"{ev_bic['bic_after']:.1f}: {'kept' if ok else 'rejected'}")
+    return (cmp["gain"] if ok else -np.inf, cause, fitted, cv, r)
+
+
+def _kept(cmp, ev_bic, opts):
+    return bool(cmp["gain"] >= float(opts["min_gain"]) and cmp["z"] >= float(opts["z"])
+                and ev_bic["bic_after"] < ev_bic["bic_before"])
+
+
+def look_ahead(ctx, spec, current_cv, done, good, results):
+    """Greedy choice checked one step ahead, when a round keeps several causes of similar gain. Two
+    effects at once make the greedy myopic: with the isotropic curve also wrong, a viscous loop fits
+    a friction loop about as well (and the anisotropy alone gains little while the loop dominates
+    the error). For each of the two best kept causes A, the next round is run on A's model; its
+    best kept cause C makes the pair (A, C) a candidate if A in turn stays kept given C (A's gain
+    over the model with C alone; else A only stood in for C). Of the pairs, the one with the
+    largest held-out gain over the current model is taken (both become findings); with none, the
+    best single cause.
+    Returns ([((gain, cause, spec, cv, row), cv before)], note for the round, next round's rows)."""
+    data, opts, weights, fold_of, rng, n_obs = ctx
+    alone = {x[1]: x for x in results}
+    best, note, extra = None, [], None
+    for a in good[:2]:
+        rows_a, res_a = run_round(ctx, a[2], a[3], done | {a[1]})
+        kept_a = sorted((x for x in res_a if np.isfinite(x[0])), key=lambda x: -x[0])
+        if not kept_a:
+            note.append({"first": a[1], "second": None})
+            continue
+        c = kept_a[0]
+        c_alone = alone.get(c[1])
+        if c_alone is None:                       # C was not fitted on its own this round: fit it now
+            ev_cur = evaluate(data, spec, data.masks(), weights)
+            ext = cand.extend(c[1], spec, data, ev_cur) if c[1] != "heterogeneity" else \
+                spec.copy(patch={**c[2].patch, "amp": 0.0})
+            row = {"cause": c[1], "statistic": float("nan"), "dof": 0, "p_value": float("nan")}
+            c_alone = test_candidate(ctx, spec, ev_cur, current_cv, ext, row) if ext is not None else None
+        if c_alone is None:
+            continue
+        back = compare(c_alone[3], c[3], opts, rng)            # A given C
+        pair = compare(current_cv, c[3], opts, rng)
+        cost = [float(ev.r @ ev.r) for ev in (evaluate(data, m, data.masks(), weights, jacobian=False)
+                                              for m in (c_alone[2], c[2]))]
+        bics = {"bic_before": bic(cost[0], n_obs, len(c_alone[2].pack())),
+                "bic_after": bic(cost[1], n_obs, len(c[2].pack()))}
+        ok = _kept(back, bics, opts)
+        note.append({"first": a[1], "second": c[1], "pair_gain": pair["gain"],
+                     "first_given_second_gain": back["gain"], "first_given_second_z": back["z"], "accepted": ok})
+        log(f"  look-ahead {a[1]} + {c[1]}: pair gain {pair['gain']:.1%}, {a[1]} given {c[1]} gain "
+            f"{back['gain']:.1%} z {back['z']:.1f}: {'accepted' if ok else 'rejected'}")
+        if ok and (best is None or pair["gain"] > best[0]):
+            best = (pair["gain"], a, c, rows_a)
+    if best is None:
+        return [(good[0], current_cv)], note, None
+    _, a, c, rows_a = best
+    return [(a, current_cv), (c, a[3])], note, rows_a
+
+
 @dataclass
 class Finding:
     cause: str
@@ -404,48 +550,26 @@ def diagnose(bundles, cfg=None, progress=True):
     findings, rounds, done = [], [], set()
     current_cv = heldout(data, spec, opts, weights, fold_of, "baseline")
     first_cv = current_cv
+    ctx = (data, opts, weights, fold_of, rng, n_obs)
     while len(findings) < int(opts["max_findings"]):
-        ev_cur = evaluate(data, spec, data.masks(), weights)
-        rows, exts = screen(data, spec, ev_cur, weights, opts, done)
-        alpha = float(opts["alpha"])
-        tested = [r for r in rows if r["p_value"] < alpha][: int(opts["max_candidates"])]
-        log("screen: " + ", ".join(f"{r['cause']} {r['statistic']:.1f}/{r['dof']} (p={r['p_value']:.2g})"
-                                   for r in rows))
-        results = []
-        for r in tested:
-            cause = r["cause"]
-            t0 = time.time()
-            ext = exts[cause]
-            try:
-                fitted, cost_ext, _, ev_ext = refit(data, ext, data.masks(), opts, weights=weights, robust=False)
-            except RuntimeError as err:
-                log(f"  {cause}: fit failed ({err})")
-                continue
-            cv = heldout(data, fitted, opts, weights, fold_of, cause)
-            if cv is None or current_cv is None:
-                continue
-            cmp = compare(current_cv, cv, opts, rng)
-            k_cur, k_ext = len(spec.pack()), len(fitted.pack())
-            cost_cur = float(ev_cur.r @ ev_cur.r)
-            ev_bic = {"bic_before": bic(cost_cur, n_obs, k_cur), "bic_after": bic(cost_ext, n_obs, k_ext)}
-            ok = (cmp["gain"] >= float(opts["min_gain"]) and cmp["z"] >= float(opts["z"])
-                  and ev_bic["bic_after"] < ev_bic["bic_before"])
-            r.update({"tested": True, "heldout": cmp, **ev_bic, "significant": bool(ok), "threshold_p": alpha,
-                      "fit_seconds": time.time() - t0})
-            log(f"  {cause}: held-out {cmp['before_mm']:.3f} -> {cmp['after_mm']:.3f} mm (gain {cmp['gain']:.1%} of the "
-                f"model error, {cmp['gain_rms']:.1%} RMS, "
-                f"z {cmp['z']:.1f}), BIC {ev_bic['bic_before']:.1f} -> {ev_bic['bic_after']:.1f}: "
-                f"{'kept' if ok else 'rejected'}")
-            results.append((cmp["gain"] if ok else -np.inf, cause, fitted, cv, r))
-        rounds.append({"round": len(rounds) + 1, "candidates": rows, "alpha": alpha})
-        good = [x for x in results if np.isfinite(x[0])]
+        rows, results = run_round(ctx, spec, current_cv, done)
+        rounds.append({"round": len(rounds) + 1, "candidates": rows, "alpha": float(opts["alpha"])})
+        good = sorted((x for x in results if np.isfinite(x[0])), key=lambda x: -x[0])
         if not good:
             break
-        good.sort(key=lambda x: -x[0])
-        _, cause, fitted, cv, r = good[0]
-        findings.append(Finding(cause, fitted, r, current_cv, cv))
-        done.add(cause)
-        spec, current_cv = fitted, cv
+        picks = [(good[0], current_cv)]
+        # look ahead only when the ranking of the two best is uncertain (the runner-up's 90% interval
+        # reaches the best's gain): a clearly weaker runner-up is no stand-in, and a round costs minutes
+        if (len(good) >= 2 and len(findings) + 2 <= int(opts["max_findings"])
+                and good[1][4]["heldout"]["gain_ci90"][1] >= good[0][0]):
+            picks, note, extra = look_ahead(ctx, spec, current_cv, done, good, results)
+            rounds[-1]["look_ahead"] = note
+            if extra is not None:
+                rounds.append({"round": len(rounds) + 1, "candidates": extra, "alpha": float(opts["alpha"])})
+        for (_, cause, fitted, cv, r), before in picks:
+            findings.append(Finding(cause, fitted, r, before, cv))
+            done.add(cause)
+            spec, current_cv = fitted, cv
     final_ev = evaluate(data, spec, data.masks(), weights, jacobian=False) or baseline_ev
     out = {
         "specimen": bundles[0].specimen.get("name", ""),
