@@ -422,8 +422,50 @@ def fit_stage(problem: Problem, max_knots=3, max_iter=40):
 KNOT_BUDGET = 15           # simulations per trial control point
 
 
+def gauss_newton(p, max_iter=30, budget=40, max_step=1.0, tol=1e-5):
+    """Levenberg-Marquardt on the stacked residuals of problem p (Problem, WangProblem: pack, unpack,
+    evaluate) in its log parameters, inside _bounds' box: one simulation with its adjoint Jacobian
+    per trial. IPOPT's line search spent most of its simulations on rejected trial points (the
+    Wang tables, the trial knots, hitting its wall time or Error_In_Step_Computation); a damped
+    Gauss-Newton step accepted or rejected whole converges in a few steps from a close start."""
+    q = p.pack()
+    lb, ub = _bounds(p, q, np.log(20.0))
+    r, J = p.evaluate(q, True)
+    cost, used, lam, status, it = float(r @ r), 1, 1e-3, "max_iter", 0
+    for it in range(1, max_iter + 1):
+        if used >= budget:
+            status = "budget"
+            break
+        A, g = J.T @ J, J.T @ r
+        D = np.diag(np.diag(A)) + 1e-12 * np.trace(A) / len(A) * np.eye(len(A))
+        d = -np.linalg.solve(A + lam * D, g)
+        d *= min(1.0, max_step / max(np.abs(d).max(), 1e-300))
+        qn = np.clip(q + d, lb, ub)
+        used += 1
+        try:
+            rn, Jn = p.evaluate(qn, True)
+            cn = float(rn @ rn)
+        except SolveError:
+            cn = np.inf
+        if cn < cost:
+            done = (cost - cn) < tol * cost or np.abs(qn - q).max() < 1e-4
+            q, r, J, cost = qn, rn, Jn, cn
+            lam = max(lam / 3.0, 1e-9)
+            if done:
+                status = "converged"
+                break
+        else:
+            lam *= 10.0
+            if lam > 1e8:
+                status = "stalled"
+                break
+    p.values = p.unpack(q)
+    p.evaluate(q, False)                       # leave the cache at the accepted point
+    log(f"    gauss-newton {status}: {it} steps, {used + 1} simulations, cost {cost:.6g}")
+    return q, cost, {"status": status, "iterations": it}
+
+
 def _lm(problem, max_iter, budget):
-    from ddsim.wang_fit import gauss_newton       # generic: any problem with pack/unpack/evaluate
     return gauss_newton(problem, max_iter, budget)
 
 

@@ -4,7 +4,7 @@ with a linearized posterior and a report of which entries the data determine (no
 
 Two stages, as the data separate: the membrane table (C_uu, C_uv, C_vv, C_ss on the (eps_max, phi)
 grid) from every non-bending experiment, then the bending curves (one per fold-line angle) from the
-drapes. Per stage, coarse to fine, damped Gauss-Newton (`gauss_newton`; or IPOPT, ddsim.fit.optimize)
+drapes. Per stage, coarse to fine, damped Gauss-Newton (`ddsim.fit.gauss_newton`; or IPOPT, ddsim.fit.optimize)
 over the log entries with the adjoint Jacobian of ddsim.fit.Problem - J^T J is the exact Gauss-Newton
 Hessian, since the energy is linear in the entries - plus two kinds of extra residual rows:
 - a weak smoothness prior (notes ch. 4-5: gamma |L p|^2): neighbouring grid entries (in strain and
@@ -30,7 +30,7 @@ import numpy as np
 
 from ddsim.cloth import wang as W
 from ddsim.cloth.experiment import build_experiment, fitting_grid
-from ddsim.fit import Problem, _frame_step, optimize, scale_search, strain_range
+from ddsim.fit import Problem, _frame_step, gauss_newton, optimize, scale_search, strain_range
 
 PRIOR_SD = 0.7            # log: neighbouring entries differ by about a factor 2
 RIDGE_SD = 3.0            # log: every entry within a factor 20 of the start (makes the prior proper)
@@ -214,51 +214,6 @@ def subsample(e, n):
     return replace(e, name=f"{e.name}@{n}", frames=[e.frames[i] for i in idx], obs=e.obs[idx], weight=e.weight[idx],
                    time=e.time[idx], labels=[e.labels[i] for i in idx], cords=cords,
                    frame_ids=None if e.frame_ids is None else e.frame_ids[idx])
-
-
-def gauss_newton(p, max_iter=30, budget=40, max_step=1.0, tol=1e-5):
-    """Levenberg-Marquardt on the stacked residuals (data, prior, stability) of WangProblem p, in the
-    log entries, inside ddsim.fit's box: one simulation with its adjoint Jacobian per trial (the
-    energy is linear in the entries, so J^T J is the exact Gauss-Newton Hessian). IPOPT's line search
-    on this objective spent most of its simulations on rejected trial points (and hit its wall time);
-    a damped Gauss-Newton step accepted or rejected whole converges in a few steps per level."""
-    from ddsim.fit import _bounds
-    from ddsim.solve import SolveError
-    q = p.pack()
-    lb, ub = _bounds(p, q, np.log(20.0))
-    r, J = p.evaluate(q, True)
-    cost, used, lam, status, it = float(r @ r), 1, 1e-3, "max_iter", 0
-    for it in range(1, max_iter + 1):
-        if used >= budget:
-            status = "budget"
-            break
-        A, g = J.T @ J, J.T @ r
-        D = np.diag(np.diag(A)) + 1e-12 * np.trace(A) / len(A) * np.eye(len(A))
-        d = -np.linalg.solve(A + lam * D, g)
-        d *= min(1.0, max_step / max(np.abs(d).max(), 1e-300))
-        qn = np.clip(q + d, lb, ub)
-        used += 1
-        try:
-            rn, Jn = p.evaluate(qn, True)
-            cn = float(rn @ rn)
-        except SolveError:
-            cn = np.inf
-        if cn < cost:
-            done = (cost - cn) < tol * cost or np.abs(qn - q).max() < 1e-4
-            q, r, J, cost = qn, rn, Jn, cn
-            lam = max(lam / 3.0, 1e-9)
-            if done:
-                status = "converged"
-                break
-        else:
-            lam *= 10.0
-            if lam > 1e8:
-                status = "stalled"
-                break
-    p.values = p.unpack(q)
-    p.evaluate(q, False)                       # leave the cache at the accepted point
-    log(f"    gauss-newton {status}: {it} steps, {used + 1} simulations, cost {cost:.6g}")
-    return q, cost, {"status": status, "iterations": it}
 
 
 # frames per experiment at each level of the coarse-to-fine fit (the last level uses them all): the

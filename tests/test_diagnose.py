@@ -33,7 +33,13 @@ CAUSES = {"hysteresis": MEMBRANE, "strain_stiffening": MEMBRANE, "anisotropy": M
           "force_sensor_offset": MEMBRANE, "time_offset": MEMBRANE}
 if ALL:
     CAUSES.update({"bending_nonlinearity": BENDING, "bending_anisotropy": BENDING})
-N_NULL = int(os.environ.get("DDSIM_TEST_NULL", "10" if ALL else "2"))
+# the issue's null rate: at most 1 of 10 seeded effect-free datasets reports a finding (each takes
+# ~20 s: the screening finds nothing to fit)
+N_NULL = int(os.environ.get("DDSIM_TEST_NULL", "10"))
+# DDSIM_TEST_ONLY=cause,cause (with DDSIM_TEST_NULL=0) runs just those hidden causes, for development
+# (the seeds and magnitudes stay those of the whole run)
+ONLY = [c for c in os.environ.get("DDSIM_TEST_ONLY", "").split(",") if c]
+RUN = [c for c in CAUSES if not ONLY or c in ONLY]
 
 
 def world(seed, effects, glitches=()):
@@ -50,16 +56,19 @@ def specimens():
     out = {}
     for i, (cause, exps) in enumerate(CAUSES.items()):
         eff = draw_effect(cause, int(rng.integers(1 << 30)))
+        if cause not in RUN:
+            continue
         out[f"hide-{cause}"] = ({"kind": "cloth", "world": world(100 + i, [eff]), "experiments": exps,
                                  "diagnose": {}}, [eff])
     for k in range(N_NULL):
         exps = MEMBRANE if (k % 2 == 0 or not ALL) else BENDING
         out[f"null-{k}"] = ({"kind": "cloth", "world": world(200 + k, []), "experiments": exps, "diagnose": {}}, [])
     two = [draw_effect("anisotropy", int(rng.integers(1 << 30))), draw_effect("hysteresis", int(rng.integers(1 << 30)))]
-    out["two-effects"] = ({"kind": "cloth", "world": world(300, two), "experiments": MEMBRANE, "diagnose": {}}, two)
     glitchy = [{"type": "force_dropout"}, {"type": "marker_loss"}]
-    out["null-glitches"] = ({"kind": "cloth", "world": world(400, [], glitchy), "experiments": MEMBRANE,
-                             "diagnose": {}}, [])
+    if not ONLY:
+        out["two-effects"] = ({"kind": "cloth", "world": world(300, two), "experiments": MEMBRANE, "diagnose": {}}, two)
+        out["null-glitches"] = ({"kind": "cloth", "world": world(400, [], glitchy), "experiments": MEMBRANE,
+                                 "diagnose": {}}, [])
     return out, base
 
 
@@ -96,7 +105,7 @@ WEAK = {}
 
 @pytest.mark.slow
 @pytest.mark.parametrize("cause", [pytest.param(c, marks=pytest.mark.xfail(reason=WEAK[c], strict=False))
-                                   if c in WEAK else c for c in CAUSES])
+                                   if c in WEAK else c for c in RUN])
 def test_hidden_cause_is_named_first_with_a_30_percent_gain(run, cause):
     _, specs, docs = run
     d = docs[f"hide-{cause}"]
@@ -126,6 +135,8 @@ def test_null_datasets_report_nothing(run):
 @pytest.mark.slow
 def test_two_effects_are_both_found(run):
     _, specs, docs = run
+    if "two-effects" not in docs:
+        pytest.skip("DDSIM_TEST_ONLY")
     found = {f["cause"] for f in docs["two-effects"]["findings"]}
     assert {"anisotropy", "hysteresis"} <= found, found
 
@@ -133,6 +144,8 @@ def test_two_effects_are_both_found(run):
 @pytest.mark.slow
 def test_glitches_are_down_weighted_not_named(run):
     _, _, docs = run
+    if "null-glitches" not in docs:
+        pytest.skip("DDSIM_TEST_ONLY")
     d = docs["null-glitches"]
     assert not d["findings"], d["result"]
     assert d["robust"]["force_repairs"], "the misread force frame is not reported"
@@ -144,6 +157,8 @@ def test_diagnose_on_the_bundles_alone_gives_the_same_answer(run, tmp_path):
     the same findings as the Snakemake run."""
     tmp, specs, docs = run
     s = "hide-time_offset"
+    if s not in specs:
+        pytest.skip("DDSIM_TEST_ONLY")
     alone = tmp_path / "alone"
     for e in specs[s][0]["experiments"]:
         shutil.copytree(tmp / "results" / s / "measured" / e, alone / e)
