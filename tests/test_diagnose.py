@@ -25,8 +25,8 @@ SEED = int(os.environ.get("DDSIM_TEST_SEED", "2012"))
 MEMBRANE = ["stretch_warp", "stretch_weft"]
 BENDING = ["bend_warp", "bend_weft"]
 # cause -> experiments the specimen measures (a bending cause needs a bending test). The bending
-# diagnoses take several minutes each (table contact at the edge), so CI runs the membrane and
-# sensor causes; DDSIM_TEST_ALL=1 (and bench/bench_diagnose.py) adds the bending ones.
+# diagnoses take several minutes each (table contact at the edge) and do not find their cause yet
+# (WEAK below), so CI runs the membrane and sensor causes; DDSIM_TEST_ALL=1 adds the bending ones.
 ALL = os.environ.get("DDSIM_TEST_ALL") == "1"
 CAUSES = {"hysteresis": MEMBRANE, "strain_stiffening": MEMBRANE, "anisotropy": MEMBRANE,
           "poisson_coupling": MEMBRANE, "rate_dependence": MEMBRANE, "heterogeneity": MEMBRANE + ["shear"],
@@ -100,7 +100,9 @@ def run(tmp_path_factory):
 
 
 # cause -> reason, for a cause known to fall short (issue 3 stays open)
-WEAK = {}
+WEAK = {c: "the 6-division grid's in-family bending misfit (held-out 1.4-1.7 mm, 15-18x the noise) hides it: "
+           "no candidate gains over 11% (docs/diagnose.md, Known limits)"
+        for c in ("bending_nonlinearity", "bending_anisotropy")}
 
 
 @pytest.mark.slow
