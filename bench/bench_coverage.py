@@ -41,5 +41,9 @@ if __name__ == "__main__":
             hits.setdefault(c, []).append(ok)
             line.append(f"{c} {r['value']:.4g} [{r['ci90'][0]:.4g}, {r['ci90'][1]:.4g}] truth {t:.4g}{'' if ok else ' MISS'}")
         print(f"seed {seed}: " + "; ".join(line), flush=True)
+        g = doc["posterior"].get("grid_error", {})
+        print(f"  posterior {doc['posterior']['seconds']:.1f} s (refined grid {g.get('seconds', 0):.1f} s); "
+              "grid delta rms (um): " + ", ".join(f"{k} {1e6 * v:.0f}" for k, v in g.get("delta_rms_m", {}).items()),
+              flush=True)
     for c, h in hits.items():
         print(f"coverage {c}: {sum(h)}/{len(h)} (goal >= {int(np.ceil(0.75 * len(h)))})")

@@ -52,6 +52,14 @@ properties:
           walkers: {type: integer, minimum: 2, default: 32}
           steps: {type: integer, minimum: 1, default: 1200}
           burn: {type: integer, minimum: 0, default: 400}
+          grid_error:
+            description: "cloth: the fitting grid's discretization error as a model term c delta (delta: the predictions on a grid refined by `refine` x the divisions minus the fitting grid's; c ~ N(mean, sd) propagated, not fitted); docs/cloth.md Posterior"
+            type: object
+            additionalProperties: false
+            properties:
+              refine: {description: "divisions factor of the refined grid; 0 = off", type: integer, minimum: 0, default: 2}
+              mean: {type: number, default: 1.0}
+              sd: {type: number, minimum: 0, default: 1.0}
       tissue:
         description: "solid specimens' fit (ddsim/tissue/stage.py DEFAULTS; docs/tissue.md): the cloth keys above do not apply, fit.posterior does unless tissue.posterior is given"
         type: object
@@ -275,7 +283,7 @@ $defs:
                   width_rel: {type: number, exclusiveMinimum: 0}
       elements: {description: tetrahedra of the world's own mesh (finer than any fitting mesh), type: integer, minimum: 48, default: 12000}
       seed: {type: integer, default: 0}
-      plate: {description: "pillow on its plate: contact (one-sided, base does not slip), sliding (bilateral, frictionless) or fixed (glued)", enum: [contact, sliding, fixed], default: contact}
+      plate: {description: "pillow on its plate: contact (one-sided, base does not slip), sliding (bilateral, frictionless) or fixed (glued); shape face ignores it (its skull side is always glued, clip skull)", enum: [contact, sliding, fixed], default: contact}
       markers: {description: surface markers, type: integer, minimum: 1, maximum: 500, default: 40}
       noise:
         type: object

@@ -676,7 +676,7 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir, threads=1)
     from ddsim import plots
     from ddsim.cloth.errors import experiment_errors
     from ddsim.io import read_bundle, write_fit, write_posterior
-    from ddsim.posterior import LinearPosterior, linearize, sample
+    from ddsim.posterior import LinearPosterior, linearize, sample, with_grid_error
 
     bundles = [read_bundle(p) for p in bundle_paths]
     fitb = [b for b in bundles if b.experiment.get("role", "fit") == "fit"]
@@ -693,6 +693,8 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir, threads=1)
     pc = cfg.get("posterior", {})
     # one posterior block per stage, as the fit is incremental: a stage's model error (coarse-grid
     # bending, say) must not move the curves another stage determined
+    grid = pc.get("grid_error", {})      # discretization-error term (ddsim/posterior.py); refine 0: off
+    grid_seconds, grid_rms = 0.0, {}
     chains_q, chains, logps, names, slices, by_curve, sig_all, accs = [], [], [], [], {}, {}, {}, []
     col = 0
     for si, (stage, free, types) in enumerate(STAGES):
@@ -700,7 +702,11 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir, threads=1)
         if not sel or result["stages"][si].get("skipped"):
             continue
         prob = Problem(sel, curves, values, free, cache)
-        frames, cords, shifted = linearize(prob)
+        t_grid = time.time()        # the linearization, mostly the refined grid's solves
+        refined, rcache = _refined(fitb, sel, model_name, result["divisions"], _frame_step(cfg, fitb),
+                                   cache, int(grid.get("refine", 2)))
+        frames, cords, shifted = linearize(prob, refined, rcache)
+        grid_seconds += time.time() - t_grid
         nq = len(prob.pack())
         q_fit = np.concatenate([prob.pack(), np.zeros(3 * len(shifted))])   # + translations (m)
         lb, ub = _bounds(prob, prob.pack(), np.inf)
@@ -712,6 +718,8 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir, threads=1)
         log(f"{model_name}: sampling the {stage} posterior ({post.ndim} parameters)")
         chain, lp, acc = sample(post, np.asarray(sig0), int(cfg.get("seed", 0)) + si, pc.get("walkers", 32),
                                 pc.get("steps", 1200), pc.get("burn", 400))
+        chain, _ = with_grid_error(post, chain, int(cfg.get("seed", 0)) + si,
+                                       float(grid.get("mean", 1.0)), float(grid.get("sd", 1.0)))
         chains.append(chain)
         chains_q.append(chain[:, :nq])
         logps.append(lp)
@@ -725,7 +733,10 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir, threads=1)
         names += ([f"log_{c}_{j}" for c in free for j in range(curves[c].n)]
                   + [f"offset_{m}_{a}" for m in shifted for a in "xyz"]
                   + [f"log_sigma_{e.name}" for e in sel]
-                  + [f"bias_{sel[ei].name}_{k}_{c}" for ei, k, c in cords][:post.nb])
+                  + [f"bias_{sel[ei].name}_{k}_{c}" for ei, k, c in cords][:post.nb]
+                  + [f"grid_{sel[ei].name}" for ei in post.grid_exps])
+        grid_rms.update({sel[ei].name: float(np.sqrt(np.mean(np.concatenate(
+            [fr["D"] for fr in frames if fr["exp"] == ei]) ** 2))) for ei in range(len(sel))})
         sig_all.update({e.name: s for e, s in zip(sel, sig0)})
         _band_plots(plots_dir, model_name, sel, frames, chain[:, :nq], q_fit[:nq])
     # blocks with more parameters ran more walkers: keep the common number of samples
@@ -744,7 +755,10 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir, threads=1)
                    "posterior": {"method": "emcee on the forward model linearized at the fit",
                                  "blocks": "one per stage (stretch, shear, bend)",
                                  "acceptance": float(np.mean(accs)), "samples": int(len(chain)),
-                                 "seconds": time.time() - t_post, "sigma_fit_m": sig_all},
+                                 "seconds": time.time() - t_post, "sigma_fit_m": sig_all,
+                                 "grid_error": {"refine": int(grid.get("refine", 2)),
+                                                "prior": [float(grid.get("mean", 1.0)), float(grid.get("sd", 1.0))],
+                                                "delta_rms_m": grid_rms, "seconds": grid_seconds}},
                    "noise": noise})
     plots.stiffness_curves(os.path.join(plots_dir, f"{model_name}_stiffness.png"), model_name, bands)
     result["offsets_m"] = {e.name: e.offset.tolist() for e in exps if e.translation_invariant}
@@ -752,6 +766,20 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir, threads=1)
     write_fit(out, result)
     log(f"{model_name}: done in {result['fit_seconds']:.1f} s fit + {time.time() - t_post:.1f} s posterior")
     return result
+
+
+def _refined(bundles, sel, model_name, divisions, frame_step, cache, refine):
+    """The experiments `sel` rebuilt on `refine` x their fitting grid's divisions ({name: exp}), and
+    their starting frames (the fit's converged frames interpolated there); ({}, {}) if refine < 2."""
+    if refine < 2:
+        return {}, {}
+    factory = lambda mesh, warp: build_model(model_name, mesh, warp)  # noqa: E731
+    by_name = {b.experiment["name"]: b for b in bundles}
+    fine = []
+    for e in sel:
+        div, conform = fitting_grid(e.type, divisions)
+        fine.append(build_experiment(by_name[e.name], factory, refine * div, frame_step, conform_round=conform))
+    return {f.name: f for f in fine}, _prolonged(sel, cache, fine)
 
 
 def _frame_step(cfg, bundles):

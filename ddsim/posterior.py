@@ -8,6 +8,15 @@ residual covariance is sigma_e^2 I + W_f W_f^T with W_f = U_f diag(force_rel T_f
 (Woodbury), sigma_e the position noise of experiment e, a free parameter. The
 linearization keeps each likelihood evaluation at O(frames * p^2), so the sampler can
 afford thousands of steps; its validity is checked by the coverage test.
+
+Discretization error (model error the i.i.d. residuals do not see): each experiment is also
+solved at the fit on a refined grid (`refined`, 2x the divisions); the refined minus the coarse
+predictions, delta_f, estimate the coarse grid's error. The predictions become
+r_f(theta) + c_e delta_f, one c_e per experiment, prior N(mean, sd^2), propagated rather than
+learned (with_grid_error): c = 1 is the refined grid, and (Richardson) the error beyond it is of
+the order of delta again, so the default N(1, 1) spans the coarse grid (0), the refined one and the
+converged limit (4/3 for a second-order, 2 for a first-order error). Where delta looks like a
+stiffness change (bending) the median moves and the interval widens accordingly.
 """
 from __future__ import annotations
 
@@ -17,8 +26,10 @@ from ddsim.cloth.experiment import initial_positions
 from ddsim.solve import factorize
 
 
-def linearize(problem):
-    """Per-frame blocks at the current fit: residual r, Jacobian G (dq), cord columns U, tensions."""
+def linearize(problem, refined=None, refined_cache=None):
+    """Per-frame blocks at the current fit: residual r, Jacobian G (dq), cord columns U, tensions;
+    with `refined` ({name: the experiment on a refined grid}, started from `refined_cache`), also
+    D: the refined minus the coarse predictions (the coarse grid's discretization error)."""
     vals = problem.values
     frames, cords_all = [], []
     for ei, e in enumerate(problem.experiments):
@@ -64,9 +75,29 @@ def linearize(problem):
                     T[j] = tension[f]
             # driven-clip displacement (for force-displacement bands) and its Jacobian
             disp, ddisp = clip_displacement(e, x, dx)
+            D = np.zeros(r.size)
+            if refined and e.name in refined:
+                D = refined_delta(e, refined[e.name], refined_cache, f, x, vals, problem.curves)[mask].ravel()
             frames.append({"exp": ei, "frame": f, "r": r.ravel(), "G": G.reshape(-1, G.shape[-1]),
-                           "U": U.reshape(r.size, ncord), "T": T, "disp": disp, "ddisp": ddisp})
+                           "U": U.reshape(r.size, ncord), "T": T, "disp": disp, "ddisp": ddisp, "D": D})
     return frames, cords_all, [problem.experiments[i].name for i in inv]
+
+
+def refined_delta(e, fine, cache, f, x, vals, curves):
+    """Refined minus coarse predictions (P, d) of frame f at the fit; zero if the refined grid does
+    not solve (then that frame carries no grid-error term)."""
+    from ddsim.solve import SolveError
+    model = fine.scene.model.with_curves(curves, vals)
+    prev = cache.get((fine.name, f - 1)) if f else None
+    x0 = cache.get((fine.name, f))
+    if x0 is None:
+        x0 = initial_positions(fine, f, prev, fine.frames[f - 1] if prev is not None else None)
+    try:
+        xf, _ = fine.scene.solve(fine.frames[f], x0, model)
+    except SolveError:
+        return np.zeros_like(e.residual(f, x))
+    cache[(fine.name, f)] = xf
+    return np.where(e.weight[f][:, None] > 0, fine.predict(xf) - e.predict(x), 0.0)
 
 
 def clip_displacement(e, x, dx):
@@ -103,6 +134,14 @@ class LinearPosterior:
         self.WG = np.array([w.T @ g for w, g in zip(W, Gx)]).reshape(F, self.Wr.shape[1], p)
         self.WW = np.array([w.T @ w for w in W]).reshape(F, self.Wr.shape[1], self.Wr.shape[1])
         self.ndim = self.nq + self.ne + self.nb
+        # discretization-error columns D (one per experiment whose refined grid moved its predictions):
+        # not sampled, propagated afterwards (grid_shift, with_grid_error)
+        D = [fr.get("D", np.zeros(len(fr["r"]))) for fr in frames]
+        self.grid_exps = [ei for ei in range(n_exp) if any(np.any(d != 0) for d, e in zip(D, self.exp) if e == ei)]
+        Dx = [np.outer(d, np.equal(self.grid_exps, e)) for d, e in zip(D, self.exp)]       # (n_f, nc)
+        nc = len(self.grid_exps)
+        self.GD = np.array([g.T @ d for g, d in zip(Gx, Dx)]).reshape(F, p, nc)
+        self.WD = np.array([w.T @ d for w, d in zip(W, Dx)]).reshape(F, self.Wr.shape[1], nc)
 
     def split(self, theta):
         q = theta[:self.nq]
@@ -129,6 +168,22 @@ class LinearPosterior:
             lp -= 0.5 * float(b @ b) / self.offset_sd ** 2
         return lp
 
+    def grid_shift(self, ls):
+        """(nq + nb, nc): the change of the conditional posterior mean of (q, b) per unit weight c_e
+        of each experiment's grid-error column, at log noise levels ls (the generalized
+        least-squares step -A^-1 Gx^T Sigma^-1 D, with Sigma_f = s2 I + W W^T by Woodbury)."""
+        s2 = np.exp(2 * np.asarray(ls))[self.exp]
+        m = self.WW.shape[1]
+        M = s2[:, None, None] * np.eye(m)[None] + self.WW
+        MiWG = np.linalg.solve(M, self.WG)                              # (F, m, p)
+        MiWD = np.linalg.solve(M, self.WD)                              # (F, m, nc)
+        A = np.einsum("fij,f->ij", self.GG - np.einsum("fmi,fmj->fij", self.WG, MiWG), 1 / s2)
+        g = np.einsum("fij,f->ij", self.GD - np.einsum("fmi,fmj->fij", self.WG, MiWD), 1 / s2)
+        if self.nb:
+            A[self.nq:, self.nq:] += np.eye(self.nb) / self.offset_sd ** 2
+        A += 1e-12 * np.trace(A) / len(A) * np.eye(len(A))             # unidentified directions stay put
+        return -np.linalg.solve(A, g)
+
     def start(self, rng, nwalkers, sigma0):
         """Walkers around the fit: q from the Gauss-Newton covariance, sigma from the residuals."""
         H = self.GG.sum(0) / np.mean(sigma0) ** 2
@@ -153,3 +208,22 @@ def sample(post: LinearPosterior, sigma0, seed, walkers=32, steps=1200, burn=400
     logp = sampler.get_log_prob(discard=burn, flat=True)
     acc = float(np.mean(sampler.acceptance_fraction))
     return chain, logp, acc
+
+
+def with_grid_error(post: LinearPosterior, chain, seed, mean=1.0, sd=1.0):
+    """The chain (sampled with c = 0, the fitting grid) with each sample's (q, b) moved by
+    grid_shift * c, c ~ N(mean, sd^2) per grid-error experiment drawn independently of the data: the
+    data would pin c (to +-1% on the bending test) although they cannot tell the grid's error from
+    the remaining model error, and the linear model's conditional posterior of (q, b) given c is the
+    c = 0 one shifted. Returns (chain with the c columns appended, the shift (nq + nb, nc))."""
+    nc = len(post.grid_exps)
+    if nc == 0:
+        return chain, np.zeros((post.nq + post.nb, 0))
+    ls = np.median(chain[:, post.nq:post.nq + post.ne], axis=0)
+    S = post.grid_shift(ls)
+    c = mean + sd * np.random.default_rng(seed).standard_normal((len(chain), nc))
+    out = chain.copy()
+    out[:, :post.nq] += c @ S[:post.nq].T
+    out[:, post.nq + post.ne:] += c @ S[post.nq:].T
+    out[:, :post.nq] = np.clip(out[:, :post.nq], post.lo, post.hi)
+    return np.hstack([out, c]), S

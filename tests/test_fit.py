@@ -154,3 +154,24 @@ def test_threads_and_multilevel(tmp_path):
         for s in (0.01, 0.03):
             kd, km = fitted_K(direct, c, s), fitted_K(multi, c, s)
             assert abs(km - kd) <= 0.02 * kd, (c, s, kd, km)
+
+
+def test_grid_error_shift_is_the_least_squares_step():
+    """The discretization-error term (ddsim/posterior.py with_grid_error): a grid error delta that a
+    stiffness change explains exactly (delta = G k) moves q by -k per unit c, the load-cell biases
+    not at all, and the samples' c follow the prior N(1, 1)."""
+    from ddsim.posterior import LinearPosterior, with_grid_error
+    rng = np.random.default_rng(0)
+    k = np.array([0.3, -0.1])
+    frames = []
+    for f in range(4):
+        G, U = rng.standard_normal((30, 2)), rng.standard_normal((30, 2))
+        frames.append({"exp": 0, "r": 1e-3 * rng.standard_normal(30), "G": G, "U": U, "T": np.ones(2), "D": G @ k})
+    post = LinearPosterior(frames, 1, np.zeros(2), (np.full(2, -5.0), np.full(2, 5.0)), 0.01, 0.005)
+    S = post.grid_shift(np.log([1e-3]))
+    assert np.allclose(S[:2, 0], -k, atol=1e-8) and np.allclose(S[2:, 0], 0.0, atol=1e-8)
+    chain = np.zeros((4000, post.ndim))
+    out, _ = with_grid_error(post, chain, seed=1)
+    assert out.shape == (4000, post.ndim + 1)
+    assert abs(np.median(out[:, -1]) - 1.0) < 0.1 and abs(np.std(out[:, -1]) - 1.0) < 0.1
+    assert np.allclose(out[:, :2], -out[:, -1:] * k[None], atol=1e-8)
