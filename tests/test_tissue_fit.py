@@ -4,25 +4,12 @@ data are still to come (see docs/tissue.md)."""
 import numpy as np
 import pytest
 
-from ddsim.io.bundle import Support
-from ddsim.tissue import bc, linear, models, nonlinear as nl, scene
+from ddsim.tissue import linear, models, nonlinear as nl
 
 
 @pytest.fixture(scope="module")
-def pillow():
-    from ddsim.tissue import fem
-    X, T = fem.box_mesh((0.06, 0.06, 0.03), (5, 5, 3))
-    body = scene.body(X, T)
-    g = np.linspace(0.008, 0.052, 5)
-    mr = np.array([[x, y, 0.03] for x in g for y in g])
-    base = bc.support_rows(X, [Support("plane", np.zeros(3), np.array([0, 0, 1.0]), mode="fixed")], 1e-6)
-    frames = []
-    for i, (cx, cy, d) in enumerate([(0.03, 0.03, 3e-3), (0.022, 0.035, 2e-3)]):
-        disc = bc.Disc(np.array([cx, cy, 0.03 - d]), np.array([0, 0, -1.0]), 0.012)
-        cand = disc.candidates(X, body.normals, body.boundary)
-        frames.append(scene.Frame(i, [disc], [cand], np.array([1.5]), mr + 1e-3, np.ones(len(mr), bool), d))
-    exp = scene.Experiment("poke", "fit", "probe", frames, scene.embed(body.mesh, mr), mr, base, 3e-4, 0.02, 0.01)
-    return body, exp
+def pillow(box_pokes):
+    return box_pokes((3e-3, 2e-3))
 
 
 def test_linear_jacobian_matches_finite_differences(pillow):

@@ -8,26 +8,14 @@ import numpy as np
 import pytest
 import yaml
 
-from ddsim.io.bundle import Support
-from ddsim.tissue import bc, fem, linear, regions, scene, stage
+from ddsim.tissue import fem, linear, regions, stage
 
 CONFIG = Path(__file__).resolve().parent.parent / "config" / "config.yaml"
 
 
 @pytest.fixture(scope="module")
-def box():
-    X, T = fem.box_mesh((0.06, 0.06, 0.03), (5, 5, 3))
-    body = scene.body(X, T)
-    g = np.linspace(0.008, 0.052, 5)
-    mr = np.array([[x, y, 0.03] for x in g for y in g])
-    base = bc.support_rows(X, [Support("plane", np.zeros(3), np.array([0, 0, 1.0]), mode="fixed")], 1e-6)
-    frames = []
-    for i, (cx, cy, d) in enumerate([(0.03, 0.03, 2e-3), (0.022, 0.035, 3e-3)]):
-        disc = bc.Disc(np.array([cx, cy, 0.03 - d]), np.array([0, 0, -1.0]), 0.012)
-        frames.append(scene.Frame(i, [disc], [disc.candidates(X, body.normals, body.boundary)], np.array([1.5]),
-                                  mr + 1e-3, np.ones(len(mr), bool), d))
-    exp = scene.Experiment("poke", "fit", "probe", frames, scene.embed(body.mesh, mr), mr, base, 3e-4, 0.02, 0.01)
-    return body, exp
+def box(box_pokes):
+    return box_pokes((2e-3, 3e-3))
 
 
 def test_fractions_measure_the_region_and_the_split_keeps_the_volume():
