@@ -405,7 +405,7 @@ def fit_stage(problem: Problem, max_knots=3, max_iter=40):
                 # from the current optimum (the new knot changes nothing yet) a local problem:
                 # Levenberg-Marquardt needs few simulations, IPOPT spent its budget of 40 on
                 # rejected line-search trials (Error_In_Step_Computation on bending)
-                q, cost_new, st = _lm(problem, max(10, max_iter // 2), budget=KNOT_BUDGET)
+                q, cost_new, st = gauss_newton(problem, max(10, max_iter // 2), budget=KNOT_BUDGET)
             except SolveError:
                 cost_new = np.inf
             if significant(cost, cost_new, n_obs):
@@ -465,16 +465,12 @@ def gauss_newton(p, max_iter=30, budget=40, max_step=1.0, tol=1e-5):
     return q, cost, {"status": status, "iterations": it}
 
 
-def _lm(problem, max_iter, budget):
-    return gauss_newton(problem, max_iter, budget)
-
-
 def refine_stage(problem: Problem, max_iter=40, budget=20):
     """The coarse grid's fit (knots and values) polished on the fitting grid: the knots stay, the
     values move by the discretization difference (a few % in stretch, ~10% in bending). From that
     close a start, Levenberg-Marquardt converges in a few simulations; IPOPT spent 120 on the
     bending stage (most on rejected line-search trials) for the same cost."""
-    q, cost, st = _lm(problem, max_iter, budget)
+    q, cost, st = gauss_newton(problem, max_iter, budget)
     log(f"  refined on the fitting grid: cost {cost:.4g} ({st['status']}, {st['iterations']} it)")
     return cost, [{"knots": {c: problem.curves[c].knots.tolist() for c in problem.free}, "cost": cost, **st,
                    "refined": True}]
