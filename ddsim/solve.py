@@ -48,6 +48,31 @@ def _backtrack(fun, y, step, E, g, gn):
     return t, out
 
 
+def _descent_step(H, g, mu, gn, label):
+    """Newton step -(H + mu D)^-1 g, mu raised (x4, from 1e-8) until the factor exists and the step
+    descends: (step, its factorization, mu, regularizations added)."""
+    diag = np.abs(H.diagonal()) + 1e-12
+    for regs in range(30):
+        try:
+            fac = factorize(H if mu == 0 else H + sp.diags(mu * diag))
+            d = -fac.solve(g)
+            if np.all(np.isfinite(d)) and d @ g < -1e-14 * np.linalg.norm(d) * np.linalg.norm(g):
+                return d, fac, mu, regs
+        except RuntimeError:        # singular factor
+            pass
+        mu = max(4 * mu, 1e-8)
+    raise SolveError(f"{label}: no descent direction found (|g| = {gn:.3e})")
+
+
+def _cap(d, max_step):
+    """d scaled down to a max-norm of max_step (m), if it is longer."""
+    if max_step is not None:
+        m = np.abs(d).max()
+        if m > max_step:
+            d = d * (max_step / m)
+    return d
+
+
 def newton(fun, y0, tol=1e-8, max_iter=200, max_step=None, label="", grad=None):
     """Minimize fun(y) -> (E, g, H). Newton steps, regularized (H + mu D) where H is not
     positive definite along the step, backtracking (Armijo) line search on E.
@@ -73,25 +98,9 @@ def newton(fun, y0, tol=1e-8, max_iter=200, max_step=None, label="", grad=None):
         gn = float(np.abs(g).max()) if g.size else 0.0
         if gn < tol:
             return y, NewtonInfo(it, E, gn, True, reg_count)
-        diag = np.abs(H.diagonal()) + 1e-12
-        step = None
-        for _ in range(30):
-            try:
-                A = H if mu == 0 else H + sp.diags(mu * diag)
-                d = -factorize(A).solve(g)
-                if np.all(np.isfinite(d)) and d @ g < -1e-14 * np.linalg.norm(d) * np.linalg.norm(g):
-                    step = d
-                    break
-            except RuntimeError:        # singular factor
-                pass
-            mu = max(4 * mu, 1e-8)
-            reg_count += 1
-        if step is None:
-            raise SolveError(f"{label}: no descent direction found (|g| = {gn:.3e})")
-        if max_step is not None:
-            m = np.abs(step).max()
-            if m > max_step:
-                step *= max_step / m
+        step, _, mu, regs = _descent_step(H, g, mu, gn, label)
+        reg_count += regs
+        step = _cap(step, max_step)
         t, (En, gn_, Hn) = _backtrack(fun, y, step, E, g, gn)
         if t < 1e-10:
             if gn < 100 * tol:
@@ -112,13 +121,6 @@ def _newton_chord(fun, grad, y0, tol, max_iter, max_step, label):
     E, g, H = fun(y)
     reg_count, mu, lu = 0, 0.0, None
 
-    def capped(d):
-        if max_step is not None:
-            m = np.abs(d).max()
-            if m > max_step:
-                d = d * (max_step / m)
-        return d
-
     for it in range(max_iter):
         gn = float(np.abs(g).max()) if g.size else 0.0
         # a Newton step lands far below tol (quadratic convergence); chord steps converge linearly
@@ -127,7 +129,7 @@ def _newton_chord(fun, grad, y0, tol, max_iter, max_step, label):
         if gn < tol and (lu is None or gn < CHORD_TOL_FACTOR * tol):
             return y, NewtonInfo(it, E, gn, True, reg_count)
         if lu is not None:                  # chord step: the last factorization, if it still contracts
-            d = capped(-lu.solve(g))
+            d = _cap(-lu.solve(g), max_step)
             slope = float(d @ g)
             if np.all(np.isfinite(d)) and slope < 0:
                 Ec, gc = grad(y + d)
@@ -143,23 +145,9 @@ def _newton_chord(fun, grad, y0, tol, max_iter, max_step, label):
             gn = float(np.abs(g).max())
             if gn < tol:
                 return y, NewtonInfo(it, E, gn, True, reg_count)
-        diag = np.abs(H.diagonal()) + 1e-12
-        step, fac = None, None
-        for _ in range(30):
-            try:
-                A = H if mu == 0 else H + sp.diags(mu * diag)
-                fac = factorize(A)
-                d = -fac.solve(g)
-                if np.all(np.isfinite(d)) and d @ g < -1e-14 * np.linalg.norm(d) * np.linalg.norm(g):
-                    step = d
-                    break
-            except RuntimeError:        # singular factor
-                pass
-            mu = max(4 * mu, 1e-8)
-            reg_count += 1
-        if step is None:
-            raise SolveError(f"{label}: no descent direction found (|g| = {gn:.3e})")
-        step = capped(step)
+        step, fac, mu, regs = _descent_step(H, g, mu, gn, label)
+        reg_count += regs
+        step = _cap(step, max_step)
         unregularized = mu == 0
         t, (En, gn_) = _backtrack(grad, y, step, E, g, gn)
         if t < 1e-10:
