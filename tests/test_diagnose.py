@@ -138,7 +138,7 @@ def test_null_datasets_report_nothing(run):
 def test_two_effects_are_both_found(run):
     _, specs, docs = run
     if "two-effects" not in docs:
-        pytest.skip("DDSIM_TEST_ONLY")
+        pytest.skip("DDSIM_TEST_ONLY names other causes: this specimen is not in the run (a developer option; CI runs all)")
     found = {f["cause"] for f in docs["two-effects"]["findings"]}
     assert {"anisotropy", "hysteresis"} <= found, found
 
@@ -147,7 +147,7 @@ def test_two_effects_are_both_found(run):
 def test_glitches_are_down_weighted_not_named(run):
     _, _, docs = run
     if "null-glitches" not in docs:
-        pytest.skip("DDSIM_TEST_ONLY")
+        pytest.skip("DDSIM_TEST_ONLY names other causes: this specimen is not in the run (a developer option; CI runs all)")
     d = docs["null-glitches"]
     assert not d["findings"], d["result"]
     assert d["robust"]["force_repairs"], "the misread force frame is not reported"
@@ -160,7 +160,7 @@ def test_diagnose_on_the_bundles_alone_gives_the_same_answer(run, tmp_path):
     tmp, specs, docs = run
     s = "hide-time_offset"
     if s not in specs:
-        pytest.skip("DDSIM_TEST_ONLY")
+        pytest.skip("DDSIM_TEST_ONLY names other causes: this specimen is not in the run (a developer option; CI runs all)")
     alone = tmp_path / "alone"
     for e in specs[s][0]["experiments"]:
         shutil.copytree(tmp / "results" / s / "measured" / e, alone / e)
