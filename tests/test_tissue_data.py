@@ -115,12 +115,13 @@ def test_fitted_field_puts_the_inclusion_where_it_is(foam):
 
 
 def test_homogeneous_linear_fit_recovers_a_linear_ish_truth(tmp_path):
-    """Noise-free pokes (2 and 4 mm) of a homogeneous, non-stiffening truth: the linear baseline's E
-    against the truth's small-strain E. The band is wide because both meshes are coarse (the
-    fitting mesh's surface edges are ~15 mm under a 30 mm disc, and the 3,000-element world is
-    itself stiffer than the continuum); measured 1.04-1.24 x the truth with the default contact
-    margin, 1.4-1.65 x without it. nu is not identifiable at this resolution (it wanders over
-    0.01-0.43 between meshes), so it is not checked."""
+    """Noise-free pokes (2 and 4 mm) of a homogeneous, non-stiffening truth: the linear baseline's
+    indentation modulus E / (1 - nu^2) against the truth's. Indentation determines that
+    combination; E and nu alone trade along it (nu wanders over 0.01-0.48 between fTetWild's
+    meshes, E over 0.75-1.31 x the truth), so they are not checked apart. The band is wide because
+    both meshes are coarse (the fitting mesh's surface edges are ~15 mm under a 30 mm disc, and the
+    3,000-element world is itself stiffer than the continuum): measured 0.91-1.24 x over six
+    meshes of one surface."""
     from ddsim.io import read_bundle
     from ddsim.tetrahedralize import tetrahedralize
     from ddsim.tissue import models, scene, stage
@@ -132,6 +133,8 @@ def test_homogeneous_linear_fit_recovers_a_linear_ish_truth(tmp_path):
     body = scene.body(pts, tets)
     exps = stage.build(bundles, body, stage.settings({}))
     q, _, _, prob = models.fit_homogeneous(body, exps, "linear")
-    E = float(np.ravel(prob.linear_equivalent(q)[0])[0])
+    E, nu = (float(np.ravel(v)[0]) for v in prob.linear_equivalent(q))
     t = truth_field(world, np.zeros((1, 3)))
-    assert 0.8 < E / t["youngs_modulus_Pa"][0] < 1.4, E
+    Et, nut = float(np.ravel(t["youngs_modulus_Pa"])[0]), float(np.ravel(t["poisson_ratio"])[0])
+    ratio = (E / (1 - nu ** 2)) / (Et / (1 - nut ** 2))
+    assert 0.8 < ratio < 1.45, (E, nu)
