@@ -142,6 +142,17 @@ $defs:
       max_iter: {type: integer, minimum: 1}
       bootstrap: {type: integer, minimum: 0}
       seed: {type: integer}
+      solid:
+        description: "solid specimens only (ddsim.diagnose.solid.DEFAULTS; docs/diagnose.md 'Solid specimens')"
+        type: object
+        additionalProperties: false
+        properties:
+          scan_radius_m: {type: array, items: {type: number, exclusiveMinimum: 0}, minItems: 1}
+          scan_spacing_m: {type: number, exclusiveMinimum: 0}
+          max_iter: {type: integer, minimum: 1}
+          cv_iter: {description: LM iterations of each leave-one-poke-out refit (from the full-data fit), type: integer, minimum: 1}
+          top_balls: {description: balls of the largest scores fitted on all pokes, type: integer, minimum: 1}
+          candidates: {type: array, items: {enum: [heterogeneity, strain_stiffening, force_sensor_offset]}}
   name:
     description: a specimen, experiment or model name (also a path component)
     type: string
@@ -255,13 +266,13 @@ $defs:
     properties:
       shape: {description: "pillow: 120 x 120 x 60 mm on a plate; face: a 12-25 mm tissue layer glued on a skull", enum: [pillow, face], default: pillow}
       truth:
-        description: "a preset name (foam_pillow, face_tissue) or {preset, overrides}; the shape's preset when absent"
+        description: "a preset name (foam_pillow, face_tissue; homogeneous_foam: foam_pillow without stiffening or inclusion, the base for world.effects) or {preset, overrides}; the shape's preset when absent"
         oneOf:
-          - {type: string, enum: [foam_pillow, face_tissue]}
+          - {type: string, enum: [foam_pillow, face_tissue, homogeneous_foam]}
           - type: object
             additionalProperties: false
             properties:
-              preset: {enum: [foam_pillow, face_tissue]}
+              preset: {enum: [foam_pillow, face_tissue, homogeneous_foam]}
               youngs_modulus_Pa: {description: small-strain Young's modulus, type: number, exclusiveMinimum: 0}
               poisson_ratio: {type: number, exclusiveMinimum: -1, exclusiveMaximum: 0.5}
               density_kg_m3: {type: number, exclusiveMinimum: 0}
@@ -305,10 +316,21 @@ $defs:
           max_step_m: {description: largest depth increment of one solve, type: number, exclusiveMinimum: 0, default: 1.0e-3}
           hover_m: {description: distance of the disc from the surface in the rest frame, type: number, exclusiveMinimum: 0, default: 5.0e-3}
       effects:
-        description: hidden effects (none implemented for solids yet)
+        description: "hidden effects on an effect-free truth (homogeneous_foam): rig.virtual.effects.SOLID_RANGES, docs/diagnose.md 'Solid specimens'"
         type: array
-        maxItems: 0
         default: []
+        items:
+          type: object
+          additionalProperties: false
+          required: [cause]
+          properties:
+            cause: {enum: [heterogeneity, strain_stiffening]}
+            magnitude: {description: "heterogeneity: stiffness factor - 1 inside the inclusion; strain_stiffening: the stiffening alpha", type: number, minimum: 0}
+            center_m: {description: "heterogeneity: inclusion centre [x, y, z] (m); default drawn from seed in the top half", type: array, items: {type: number}, minItems: 3, maxItems: 3}
+            radii_m: {description: "heterogeneity: ellipsoid radii (m)", type: array, items: {type: number, exclusiveMinimum: 0}, minItems: 3, maxItems: 3}
+            width_rel: {type: number, exclusiveMinimum: 0}
+            seed: {description: "heterogeneity: seed of the centre (default: the world's)", type: integer}
+            beta: {description: "strain_stiffening: the exponent's beta", type: number, exclusiveMinimum: 0}
 
   world:
     description: the virtual rig's world for one specimen (ground truth, sensors, protocol)

@@ -63,7 +63,7 @@ def cmd_validate(a):
 def cmd_diagnose(a):
     from ddsim.diagnose import run
     cfg = _json_arg(a.config, "--config") if a.config else {}
-    run(a.bundles, cfg, a.out, a.md, a.plots)
+    run(a.bundles, cfg, a.out, a.md, a.plots, tet_path=a.tets)
 
 
 def cmd_tetrahedralize(a):
@@ -119,6 +119,7 @@ def parser():
     s.add_argument("--out", required=True, help="diagnosis json")
     s.add_argument("--md", required=True, help="diagnosis markdown")
     s.add_argument("--plots", required=True, help="folder for the plots")
+    s.add_argument("--tets", help="a solid specimen's tet mesh (results/{specimen}/tet.vtu); default: the bundles' own")
     s.add_argument("bundles", nargs="+", help="bundle folders (the fitting experiments are used)")
     s.set_defaults(func=cmd_diagnose)
 

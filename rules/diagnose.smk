@@ -6,12 +6,14 @@ from ddsim.config import diagnose_config
 rule diagnose:
     input:
         bundles=lambda w: bundles(w.specimen, role="fit"),
+        tets=lambda w: tet_mesh(w.specimen),      # a solid's fitting mesh (rule tetrahedralize)
     output:
         json="results/{specimen}/diagnosis.json",
         md="results/{specimen}/diagnosis.md",
     params:
         config=lambda w: diagnose_config(config, w.specimen),
         plots=lambda w, output: Path(output.json).parent / "plots",
+        tets=lambda w: tets_arg(w.specimen),
     log:
         "logs/diagnose/{specimen}.log",
     threads: 1
@@ -22,4 +24,4 @@ rule diagnose:
         "../envs/mechanics.yaml"
     shell:
         "ddsim diagnose --config {params.config:q} --out {output.json:q} --md {output.md:q} "
-        "--plots {params.plots:q} {input.bundles:q} > {log:q} 2>&1"
+        "--plots {params.plots:q} {params.tets} {input.bundles:q} > {log:q} 2>&1"

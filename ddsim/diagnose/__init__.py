@@ -616,12 +616,19 @@ def _finding_json(f: Finding, data):
     return out
 
 
-def run(bundle_paths, cfg, out_json, out_md, plots_dir):
-    """Stage entry: bundles in; diagnosis json, markdown and plots out (ddsim diagnose)."""
+def run(bundle_paths, cfg, out_json, out_md, plots_dir, tet_path=None):
+    """Stage entry: bundles in; diagnosis json, markdown and plots out (ddsim diagnose). Solid
+    bundles (specimen kind solid) go to ddsim.diagnose.solid, on the tet mesh at `tet_path`."""
     from ddsim.diagnose.report import candidates_plot, markdown, residual_plots
     from ddsim.io import read_bundle
     from ddsim.io.diagnosis import write_diagnosis, write_text
     bundles = [read_bundle(p) for p in bundle_paths]
+    kinds = {b.specimen.get("kind", "cloth") for b in bundles}
+    if len(kinds) > 1:
+        raise ValueError(f"diagnose: the bundles mix specimen kinds {sorted(kinds)} (specimen.kind)")
+    if kinds == {"solid"}:
+        from ddsim.diagnose import solid
+        return solid.run(bundles, cfg, out_json, out_md, plots_dir, tet_path)
     doc, ctx = diagnose(bundles, cfg)
     plots = residual_plots(plots_dir, doc["specimen"], ctx) + candidates_plot(plots_dir, doc["specimen"], doc)
     doc["plots"] = plots

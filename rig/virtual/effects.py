@@ -77,6 +77,23 @@ GLITCHES = {
     "marker_loss": {"first_frame": None, "n_frames": None, "center_m": None, "radius_m": 0.02,
                     "experiment": None},
 }
+# Solid (soft-tissue) specimens, rig.virtual.tissue: cause -> (lo, hi, default) of `magnitude`,
+# on an effect-free truth (world.truth: homogeneous_foam). Chosen so the effect is well above
+# the rig's noise (0.3 mm markers, 2 % force) on 5 pokes of 2-6 mm with a 20 mm disc
+# (bench/bench_diagnose_solid.py; docs/diagnose.md "Solid specimens").
+SOLID_RANGES = {
+    "heterogeneity": (3.0, 5.0, 4.0),
+    "strain_stiffening": (3.0, 6.0, 4.0),     # alpha 3 (beta 4): held-out gain 45%, the null's 21%
+}
+SOLID_MEANING = {
+    "heterogeneity": "a stiff ellipsoidal inclusion: mu and lambda x (1 + magnitude) inside it",
+    "strain_stiffening": "alpha of psi += mu alpha / (2 beta) (exp(beta s) - 1 - beta s), s = I1 - 3 - 2 ln J",
+}
+# extra keys (None: computed from the seed, rig.virtual.tissue.apply_effects)
+SOLID_EXTRA = {
+    "heterogeneity": {"center_m": None, "radii_m": [0.025, 0.025, 0.014], "width_rel": 0.1, "seed": None},
+    "strain_stiffening": {"beta": 4.0},
+}
 PATCH_MARGIN = 0.012             # m, a seeded patch stays this far inside the sample (off the clips)
 PATCH_RADIUS_M = (0.02, 0.03)    # m, range of the seeded patch radius
 SUBSTEP_PER_TAU = 16             # default rate substep: tau / this, at most MAX_SUBSTEP_S
@@ -229,11 +246,13 @@ def parse_glitches(glitches, where: str = "world.glitches") -> list[dict]:
     return out
 
 
-def draw_effect(cause: str, seed: int) -> dict:
-    """{cause, magnitude}: the magnitude drawn uniformly in RANGES[cause] from `seed`."""
-    if cause not in RANGES:
-        raise EffectError(f"cause: {cause!r} is not one of {', '.join(RANGES)}")
-    lo, hi, _ = RANGES[cause]
+def draw_effect(cause: str, seed: int, kind: str = "cloth") -> dict:
+    """{cause, magnitude}: the magnitude drawn uniformly in RANGES[cause] (SOLID_RANGES for
+    kind "solid") from `seed`."""
+    ranges = SOLID_RANGES if kind == "solid" else RANGES
+    if cause not in ranges:
+        raise EffectError(f"cause: {cause!r} is not one of {', '.join(ranges)}")
+    lo, hi, _ = ranges[cause]
     rng = np.random.default_rng([int(seed), zlib.crc32(cause.encode("utf-8"))])
     return {"cause": cause, "magnitude": float(rng.uniform(lo, hi))}
 

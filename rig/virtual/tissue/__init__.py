@@ -61,16 +61,87 @@ def world_noise(world: dict) -> dict:
     return {**NOISE, **{k: float(v) for k, v in (world.get("noise") or {}).items()}}
 
 
-def check_effects(world: dict):
-    for effect in world.get("effects") or []:
-        name = effect.get("cause") if isinstance(effect, dict) else effect
-        raise NotImplementedError(f"world.effects: effect {name!r} is not implemented in rig.virtual.tissue yet")
+def apply_effects(world: dict, truth: dict) -> dict:
+    """The truth with world.effects applied (docs/diagnose.md, "Solid specimens"): `heterogeneity`
+    puts a stiff ellipsoidal inclusion of stiffness factor 1 + magnitude (its centre drawn from
+    the effect's `seed`, default the world's, inside the specimen's top half, or given), and
+    `strain_stiffening` sets the stiffening alpha = magnitude. Only on a truth without that
+    effect already (e.g. preset homogeneous_foam): a hidden effect must be the only one of its kind."""
+    from rig.virtual.effects import SOLID_EXTRA, SOLID_RANGES, EffectError
+    effects = world.get("effects") or []
+    if not isinstance(effects, list):
+        raise EffectError(f"world.effects: expected a list of {{cause, magnitude}} objects, found {effects!r}")
+    if not effects:
+        return truth
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in truth.items()}
+    seen = set()
+    for i, eff in enumerate(effects):
+        at = f"world.effects[{i}]"
+        if not isinstance(eff, dict) or "cause" not in eff:
+            raise EffectError(f"{at}: expected {{cause, magnitude, ...}}, found {eff!r}")
+        cause = eff["cause"]
+        if cause not in SOLID_RANGES:
+            raise EffectError(f"{at}.cause: {cause!r} is not a solid effect ({', '.join(SOLID_RANGES)})")
+        if cause in seen:
+            raise EffectError(f"{at}.cause: {cause} is given twice")
+        seen.add(cause)
+        unknown = sorted(set(eff) - {"cause", "magnitude", *SOLID_EXTRA[cause]})
+        if unknown:
+            raise EffectError(f"{at}.{unknown[0]}: unknown key for cause {cause} "
+                              f"(known: magnitude, {', '.join(SOLID_EXTRA[cause])})")
+        e = {**SOLID_EXTRA[cause], **eff}
+        m = float(e.get("magnitude", SOLID_RANGES[cause][2]))
+        if not np.isfinite(m) or m < 0:
+            raise EffectError(f"{at}.magnitude: {m!r} out of bounds (must be >= 0)")
+        if cause == "strain_stiffening":
+            if float((truth.get("stiffening") or {}).get("alpha", 0.0)) != 0.0:
+                raise EffectError(f"{at}: the truth already stiffens (world.truth stiffening.alpha != 0); "
+                                  "use preset homogeneous_foam")
+            out["stiffening"] = {"alpha": m, "beta": float(e["beta"])}
+        else:
+            inc = truth.get("inclusion")
+            if inc and float(inc.get("stiffness_ratio", 1.0)) != 1.0:
+                raise EffectError(f"{at}: the truth already has an inclusion (world.truth inclusion); "
+                                  "use preset homogeneous_foam")
+            radii = np.asarray(e["radii_m"], float)
+            if radii.shape != (3,) or np.any(radii <= 0):
+                raise EffectError(f"{at}.radii_m: expected three radii > 0 (m), found {e['radii_m']!r}")
+            center = e["center_m"]
+            if center is None:
+                center = inclusion_centre(world, radii, int(world.get("seed", 0) if e["seed"] is None else e["seed"]))
+            center = np.asarray(center, float)
+            if center.shape != (3,):
+                raise EffectError(f"{at}.center_m: expected [x, y, z] (m), found {e['center_m']!r}")
+            out["inclusion"] = {"center_m": center.tolist(), "radii_m": radii.tolist(),
+                                "stiffness_ratio": 1.0 + m, "width_rel": float(e["width_rel"])}
+    return out
+
+
+def inclusion_centre(world: dict, radii, seed: int) -> list:
+    """A seeded inclusion centre in the pillow's top half: x, y within +-30 mm of the middle
+    (under the pokes), z between mid-height and the surface less 4 mm and the z radius (the face
+    needs center_m given: its layer has no simple top half)."""
+    from rig.virtual.effects import EffectError
+    from .mesh import pillow_height
+    if world.get("shape", "pillow") != "pillow":
+        raise EffectError("world.effects: heterogeneity on shape face needs center_m")
+    u = np.random.default_rng([int(seed), zlib.crc32(b"solid-heterogeneity")]).uniform(0.0, 1.0, 3)
+    xy = (u[:2] - 0.5) * 0.06
+    lo = 0.5 * PILLOW["H"]
+    top = float(pillow_height(xy[0], xy[1])) - 0.004 - float(radii[2])
+    return [float(xy[0]), float(xy[1]), float(lo + u[2] * max(top - lo, 0.0))]
+
+
+def true_truth(world: dict) -> dict:
+    """The world's truth parameters with its effects applied (what the world simulates)."""
+    shape = world.get("shape", "pillow")
+    return apply_effects(world, load_truth(world.get("truth"), shape))
 
 
 def build_world(world: dict):
     """(mesh, truth, support, rng_markers, rng_calibration) of a solid world block."""
     shape = world.get("shape", "pillow")
-    truth = load_truth(world.get("truth"), shape)
+    truth = true_truth(world)
     rng_mesh, rng_markers, rng_cal = specimen_streams(world.get("seed", 0))
     mesh = specimen_mesh(shape, int(world.get("elements", 12000)), rng_mesh)
     support = world.get("plate", "contact") if shape == "pillow" else "glued"
@@ -209,7 +280,6 @@ def capture(spec: dict, out_dir, plot: bool = True) -> None:
     out_dir (frame 0: probe hovering, no load; frame k: disc pushed depths_m[k-1] past contact)."""
     world, exp = spec["world"], dict(spec["experiment"])
     name = exp["name"]
-    check_effects(world)
     noise = world_noise(world)
     probe_cfg = {**PROBE, **(world.get("probe") or {})}
     t0 = time.perf_counter()
@@ -299,8 +369,7 @@ def capture(spec: dict, out_dir, plot: bool = True) -> None:
 def truth_field(world: dict, points) -> dict:
     """The truth at `points` (n, 3): small-strain Young's modulus (Pa) and Poisson ratio, and the
     inclusion's stiffness ratio. For tests only: nothing of it is in any bundle."""
-    shape = world.get("shape", "pillow")
-    truth = load_truth(world.get("truth"), shape)
+    truth = true_truth(world)
     f = inclusion_factor(truth, np.atleast_2d(np.asarray(points, float)))
     inc = truth.get("inclusion") or {}
     return {"youngs_modulus_Pa": float(truth["youngs_modulus_Pa"]) * f,

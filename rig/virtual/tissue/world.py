@@ -29,6 +29,10 @@ PRESETS = {
                     "stiffening": {"alpha": 2.0, "beta": 4.0},
                     "inclusion": {"center_m": [0.018, -0.015, 0.032], "radii_m": [0.022, 0.026, 0.014],
                                   "stiffness_ratio": 4.0, "width_rel": 0.1}},
+    # the effect-free base of the diagnosis tests (docs/diagnose.md, "Solid specimens"): the foam
+    # without stiffening or inclusion; world.effects add them back at a seeded magnitude
+    "homogeneous_foam": {"youngs_modulus_Pa": 25e3, "poisson_ratio": 0.25, "density_kg_m3": 40.0,
+                         "stiffening": {"alpha": 0.0, "beta": 4.0}, "inclusion": None},
     "face_tissue": {"youngs_modulus_Pa": 8e3, "poisson_ratio": 0.45, "density_kg_m3": 1050.0,
                     "stiffening": {"alpha": 1.5, "beta": 6.0},
                     "inclusion": {"center_m": [0.03, -0.015, 0.03], "radii_m": [0.014, 0.012, 0.006],

@@ -1,0 +1,72 @@
+"""Rates of the solid diagnosis over seeds (docs/diagnose.md, "Solid specimens"): for each seed an
+effect-free world and one world per hidden cause (magnitude drawn in SOLID_RANGES), the same five
+pokes as tests/test_diagnose_solid.py, captured, tetrahedralized and diagnosed in-process.
+
+    .venv/bin/python bench/bench_diagnose_solid.py --seeds 3 --out /tmp/bench_solid
+Prints per dataset the finding, gain, z, location error and CPU seconds, then the rates."""
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from test_diagnose_solid import POKES, TET, world  # noqa: E402
+
+from rig.virtual.effects import draw_effect  # noqa: E402
+
+
+def dataset(root, seed, effects):
+    from ddsim.tetrahedralize import run as tet_run
+    from rig.virtual.tissue import capture
+    paths = []
+    for name, exp in POKES.items():
+        spec = {"name": root.name, "kind": "solid", "world": world(seed, effects),
+                "experiment": {"name": name, "type": "probe", **exp}}
+        capture(spec, str(root / "measured" / name), plot=False)
+        paths.append(str(root / "measured" / name))
+    tet_run(paths, TET, str(root / "tet.vtu"), str(root / "q.json"), str(root / "tet.png"))
+    return paths
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--out", default="/tmp/bench_diagnose_solid")
+    a = p.parse_args()
+    from ddsim.diagnose.solid import run
+    from rig.virtual.tissue import true_truth
+    rows = []
+    rng = np.random.default_rng(2012)
+    for k in range(a.seeds):
+        for cause in (None, "heterogeneity", "strain_stiffening"):
+            eff = [draw_effect(cause, int(rng.integers(1 << 30)), kind="solid")] if cause else []
+            seed = 800 + 10 * k + (0 if cause is None else 1 if cause == "heterogeneity" else 2)
+            root = Path(a.out) / f"{cause or 'null'}-{k}"
+            paths = dataset(root, seed, eff)
+            from ddsim.io import read_bundle
+            t = time.process_time()
+            doc = run([read_bundle(q) for q in paths], {}, str(root / "d.json"), str(root / "d.md"), str(root / "plots"),
+                      str(root / "tet.vtu"))
+            first = doc["findings"][0] if doc["findings"] else None
+            err = None
+            if first and first["cause"] == "heterogeneity" and cause == "heterogeneity":
+                c = np.asarray(true_truth(world(seed, eff))["inclusion"]["center_m"])
+                err = float(np.linalg.norm(np.asarray(first["location"]["center_m"]) - c))
+            rows.append({"hidden": cause, "magnitude": eff[0]["magnitude"] if eff else None,
+                         "found": first["cause"] if first else "none", "gain": first["gain"] if first else None,
+                         "z": first["evidence"]["z"] if first else None, "location_error_m": err,
+                         "cpu_s": time.process_time() - t})
+            print(json.dumps(rows[-1]), flush=True)
+    for cause in (None, "heterogeneity", "strain_stiffening"):
+        sel = [r for r in rows if r["hidden"] == cause]
+        ok = sum(r["found"] == (cause or "none") for r in sel)
+        print(f"{cause or 'null'}: {ok}/{len(sel)} right, CPU {np.mean([r['cpu_s'] for r in sel]):.0f} s per diagnosis")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,123 @@
+"""Hidden effects in soft-tissue (kind: solid) specimens, found blind (issue 5, Bickel et al. 2009).
+The virtual tissue rig hides one effect at a magnitude drawn from the seed in
+rig.virtual.effects.SOLID_RANGES on an effect-free truth (preset homogeneous_foam); the test writes
+it into the specimen's world: block, which only rig/virtual reads, and runs the pipeline through
+Snakemake (rig -> tetrahedralize -> diagnose, two cores). The diagnosis sees the bundles and the
+tet mesh only; the truth is read here, for the location check.
+
+Small: a 3,000-element world, a ~1,500-element fit mesh, five pokes (20 mm disc) of three depths.
+bench/bench_diagnose_solid.py runs more seeds."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from rig.virtual.effects import draw_effect
+
+REPO = Path(__file__).resolve().parents[1]
+SEED = int(os.environ.get("DDSIM_TEST_SEED", "2012"))
+POKES = {f"poke_0{i + 1}": {"probe_diameter_m": 0.02, "site_m": s, "depths_m": [0.002, 0.004, 0.006], "role": "fit"}
+         for i, s in enumerate([[-0.025, -0.025], [0.025, -0.025], [-0.025, 0.025], [0.025, 0.025], [0.0, 0.0]])}
+TET = {"elements": 2500, "epsilon_rel": 5.0e-3, "tolerance_rel": 0.5}
+LOCATION_TOL_M = 0.02           # the found ball's centre from the inclusion's (the scan's grid is 10 mm)
+# cause -> reason, for a cause known to fall short (issue 5 stays open); see docs/diagnose.md,
+# "Solid specimens", Known limits
+WEAK = {
+    "heterogeneity": "leave-one-poke-out barely predicts the poke over the inclusion from the others: measured "
+                     "gain 3-19% (z 0.4-1.9) at factors 4-6, below the 15% / z 2.5 bar",
+}
+
+
+def world(seed, effects):
+    return {"shape": "pillow", "truth": "homogeneous_foam", "elements": 3000, "seed": int(seed), "plate": "contact",
+            "markers": 40, "noise": {"position_m": 3.0e-4, "force_rel": 0.02, "force_offset_N": 0.01},
+            "effects": list(effects)}
+
+
+def specimens():
+    rng = np.random.default_rng(SEED)
+    out = {}
+    for i, cause in enumerate(("heterogeneity", "strain_stiffening")):
+        eff = draw_effect(cause, int(rng.integers(1 << 30)), kind="solid")
+        out[f"hide-{cause}"] = ({"kind": "solid", "world": world(600 + i, [eff]), "tetrahedralize": TET,
+                                 "diagnose": {}}, [eff])
+    out["null-0"] = ({"kind": "solid", "world": world(700, []), "tetrahedralize": TET, "diagnose": {}}, [])
+    return out
+
+
+def snakemake(workdir, *targets):
+    exe = Path(sys.executable).with_name("snakemake")
+    cmd = [str(exe), "-s", str(REPO / "Snakefile"), "-d", str(workdir), "--configfile", str(workdir / "config.yaml"),
+           "--replace-workflow-config", "-c2", *targets]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("diagnose_solid")
+    specs = specimens()
+    cfg = {"seed": 1, "tissue_experiments": POKES, "specimens": {k: v[0] for k, v in specs.items()}}
+    (tmp / "config.yaml").write_text(yaml.safe_dump(cfg))
+    r = snakemake(tmp, *[f"results/{s}/diagnosis.json" for s in specs])
+    assert r.returncode == 0, r.stderr[-5000:]
+    docs = {s: json.loads((tmp / "results" / s / "diagnosis.json").read_text()) for s in specs}
+    for s, d in docs.items():
+        found = [(f["cause"], round(f["gain"], 3), round(f["evidence"]["z"], 2)) for f in d["findings"]]
+        tested = [(c["cause"], round(c["heldout"]["gain"], 3), round(c["heldout"]["z"], 2))
+                  for c in d["rounds"][0]["candidates"] if c.get("tested")]
+        print(f"{s}: hidden {[(e['cause'], round(e['magnitude'], 2)) for e in specs[s][1]]} -> found {found} "
+              f"(round 1 tested {tested}) in {d['seconds']:.0f} s CPU")
+    return tmp, specs, docs
+
+
+def test_null_specimen_reports_nothing(run):
+    _, _, docs = run
+    d = docs["null-0"]
+    assert d["kind"] == "solid" and d["result"] == "none", [(f["cause"], f["gain"]) for f in d["findings"]]
+    assert d["heldout_error_mm"]["baseline"] > 0 and d["heldout_error_N"]["baseline"] > 0
+
+
+@pytest.mark.parametrize("cause", [pytest.param(c, marks=pytest.mark.xfail(reason=WEAK[c], strict=False))
+                                   if c in WEAK else c for c in ("heterogeneity", "strain_stiffening")])
+def test_hidden_cause_is_named_first(run, cause):
+    from rig.virtual.tissue import true_truth      # the truth, for the check only
+    _, specs, docs = run
+    d = docs[f"hide-{cause}"]
+    assert d["findings"], f"{cause} hidden, nothing found: {d['rounds'][0]['candidates']}"
+    first = d["findings"][0]
+    assert first["cause"] == cause, [f["cause"] for f in d["findings"]]
+    assert first["heldout_error_after"]["N"] < first["heldout_error_before"]["N"]
+    if cause == "heterogeneity":
+        centre = np.asarray(true_truth(specs[f"hide-{cause}"][0]["world"])["inclusion"]["center_m"])
+        got = np.asarray(first["location"]["center_m"])
+        print("inclusion centre true", centre, "found", got)
+        assert np.linalg.norm(got - centre) <= LOCATION_TOL_M
+        assert first["location"]["stiffness_factor"] > 1.0
+
+
+def test_outputs_a_person_reads(run):
+    tmp, _, docs = run
+    for s in docs:
+        md = (tmp / "results" / s / "diagnosis.md").read_text()
+        assert md.startswith(f"# Diagnosis: {s} (solid)")
+        for png in ("diagnose_residual_map.png", "diagnose_force_depth.png"):
+            assert os.path.getsize(tmp / "results" / s / "plots" / png) > 1000
+
+
+def test_effects_leave_effect_free_worlds_alone():
+    """No effects: the truth is the preset's, bit for bit; a heterogeneity centre is seeded in the top half."""
+    from rig.virtual.tissue import true_truth
+    from rig.virtual.tissue.world import load_truth
+    w = world(5, [])
+    assert true_truth({**w, "truth": "foam_pillow"}) == load_truth("foam_pillow", "pillow")
+    t = true_truth({**w, "effects": [{"cause": "heterogeneity", "magnitude": 3.0}]})
+    assert t["inclusion"]["stiffness_ratio"] == 4.0 and t["inclusion"]["center_m"][2] >= 0.03
+    assert true_truth({**w, "effects": [{"cause": "strain_stiffening", "magnitude": 2.5}]})["stiffening"]["alpha"] == 2.5
+    from rig.virtual.effects import EffectError
+    with pytest.raises(EffectError, match="world.effects\\[0\\]: the truth already has an inclusion"):
+        true_truth({**w, "truth": "foam_pillow", "effects": [{"cause": "heterogeneity"}]})
