@@ -55,6 +55,20 @@ class Problem:
             for f in range(e.n_frames):
                 self.cache.pop((e.name, f), None)
 
+    def snapshot(self):
+        """The cached solutions and their predictors (solves replace arrays, never mutate them)."""
+        return dict(self.cache), dict(self._at), dict(self._tangent)
+
+    def restore(self, snap):
+        """Back to a snapshot: a rejected trial's equilibria must not be the next solve's start. Near
+        the table edge a drape has neighbouring equilibria, and a start from a rejected point's
+        lands on another one (measured on a 31-division bending trial knot: the same parameters
+        cost 0.3% more after a rejected step), so the accepted point's cost was no longer the one
+        the next trial is compared with."""
+        for d, saved in zip((self.cache, self._at, self._tangent), snap):
+            d.clear()
+            d.update(saved)
+
     def unpack(self, q):
         vals, i = dict(self.values), 0
         for c in self.free:
@@ -431,6 +445,8 @@ def gauss_newton(p, max_iter=30, budget=40, max_step=1.0, tol=1e-5):
     q = p.pack()
     lb, ub = _bounds(p, q, np.log(20.0))
     r, J = p.evaluate(q, True)
+    keep = getattr(p, "snapshot", lambda: None)
+    snap = keep()
     cost, used, lam, status, it = float(r @ r), 1, 1e-3, "max_iter", 0
     for it in range(1, max_iter + 1):
         if used >= budget:
@@ -450,11 +466,14 @@ def gauss_newton(p, max_iter=30, budget=40, max_step=1.0, tol=1e-5):
         if cn < cost:
             done = (cost - cn) < tol * cost or np.abs(qn - q).max() < 1e-4
             q, r, J, cost = qn, rn, Jn, cn
+            snap = keep()
             lam = max(lam / 3.0, 1e-9)
             if done:
                 status = "converged"
                 break
         else:
+            if snap is not None:
+                p.restore(snap)
             lam *= 10.0
             if lam > 1e8:
                 status = "stalled"
