@@ -175,3 +175,71 @@ def test_grid_error_shift_is_the_least_squares_step():
     assert out.shape == (4000, post.ndim + 1)
     assert abs(np.median(out[:, -1]) - 1.0) < 0.1 and abs(np.std(out[:, -1]) - 1.0) < 0.1
     assert np.allclose(out[:, :2], -out[:, -1:] * k[None], atol=1e-8)
+
+
+def test_clamp_lines_marginalized_exactly():
+    """The clamp-line shifts (ddsim/posterior.py: prior N(0, E_sd^2), shared by an experiment's frames),
+    with clamp="marginal", are marginalized exactly: the log posterior equals the dense Gaussian log likelihood with
+    Sigma = blockdiag(s2 I + W W^T) + E S E^T (up to a constant), and grid_shift is the dense GLS step."""
+    from ddsim.posterior import LinearPosterior
+    rng = np.random.default_rng(3)
+    sd, frames = np.array([2e-3, 1e-3]), []
+    for f in range(5):
+        ei = f % 2
+        E = np.zeros((12, 2))
+        E[:, ei] = 0.05 * rng.standard_normal(12)
+        frames.append({"exp": ei, "r": 1e-3 * rng.standard_normal(12), "G": rng.standard_normal((12, 2)) * 1e-3,
+                       "U": rng.standard_normal((12, 2)) * 1e-3, "T": np.array([1.0, 2.0]),
+                       "D": 1e-4 * rng.standard_normal(12), "E": E, "E_sd": sd})
+    post = LinearPosterior(frames, 2, np.zeros(2), (np.full(2, -5.0), np.full(2, 5.0)), 0.01, 0.005, clamp="marginal")
+
+    def dense(theta):
+        q, ls, b = post.split(theta)
+        d = np.concatenate([q, b])
+        r = np.concatenate([fr["r"] + np.hstack([fr["G"], fr["U"]]) @ d for fr in frames])
+        blocks = [np.exp(2 * ls[fr["exp"]]) * np.eye(12) + (fr["U"] * 0.01 * fr["T"]) @ (fr["U"] * 0.01 * fr["T"]).T
+                  for fr in frames]
+        E = np.vstack([fr["E"] for fr in frames])
+        from scipy.linalg import block_diag
+        S = block_diag(*blocks) + E @ np.diag(sd ** 2) @ E.T
+        return -0.5 * (r @ np.linalg.solve(S, r) + np.linalg.slogdet(S)[1]) - 0.5 * b @ b / 0.005 ** 2, S
+    thetas = [np.concatenate([0.1 * rng.standard_normal(2), np.log([1e-3, 2e-3]) + 0.1 * rng.standard_normal(2),
+                              0.003 * rng.standard_normal(2)]) for _ in range(3)]
+    diffs = [post(t) - dense(t)[0] for t in thetas]
+    assert np.ptp(diffs) < 1e-6 * abs(dense(thetas[0])[0]), diffs
+    ls = thetas[0][2:4]
+    _, S = dense(np.concatenate([np.zeros(2), ls, np.zeros(2)]))
+    Gx = np.vstack([np.hstack([fr["G"], fr["U"]]) for fr in frames])
+    Dx = np.zeros((len(Gx), 2))
+    for i, fr in enumerate(frames):
+        Dx[12 * i:12 * i + 12, fr["exp"]] = fr["D"]
+    A = Gx.T @ np.linalg.solve(S, Gx)
+    A[2:, 2:] += np.eye(2) / 0.005 ** 2
+    step = -np.linalg.solve(A, Gx.T @ np.linalg.solve(S, Dx))
+    assert np.allclose(post.grid_shift(ls), step, rtol=1e-6, atol=1e-12)
+
+
+def test_clamp_lines_propagated():
+    """By default the clamp lines are propagated, not learned: the likelihood ignores E, and each
+    sample's (q, b) moves by the dense least-squares step per unit clamp shift times its own draw
+    delta ~ N(0, E_sd^2)."""
+    from ddsim.posterior import LinearPosterior, with_grid_error
+    rng = np.random.default_rng(4)
+    frames = []
+    for f in range(4):
+        G = rng.standard_normal((20, 2))
+        E = np.zeros((20, 1))
+        E[:, 0] = G @ np.array([0.5, 0.0]) + 0.01 * rng.standard_normal(20)   # mostly a change of q_0
+        frames.append({"exp": 0, "r": 1e-3 * rng.standard_normal(20), "G": G, "U": np.zeros((20, 1)),
+                       "T": np.zeros(1), "D": np.zeros(20), "E": E, "E_sd": np.array([2e-3])})
+    post = LinearPosterior(frames, 1, np.zeros(2), (np.full(2, -5.0), np.full(2, 5.0)), 0.01, 0.0)
+    plain = LinearPosterior(frames, 1, np.zeros(2), (np.full(2, -5.0), np.full(2, 5.0)), 0.01, 0.0, clamp="none")
+    theta = np.array([0.01, -0.02, np.log(1e-3)])
+    assert post(theta) == plain(theta)
+    S = post.clamp_shift(np.log([1e-3]))
+    Gx, E = np.vstack([fr["G"] for fr in frames]), np.vstack([fr["E"] for fr in frames])
+    assert np.allclose(S, -np.linalg.lstsq(Gx, E, rcond=None)[0], rtol=1e-6)
+    chain = np.tile([0.0, 0.0, np.log(1e-3)], (4000, 1))
+    out, _ = with_grid_error(post, chain, seed=2)
+    assert out.shape == chain.shape
+    assert abs(np.std(out[:, 0]) - 2e-3 * abs(S[0, 0])) < 0.05 * 2e-3 * abs(S[0, 0])
