@@ -2,7 +2,7 @@
 effect-free world and one world per hidden cause (magnitude drawn in SOLID_RANGES), the same five
 pokes as tests/test_diagnose_solid.py, captured, tetrahedralized and diagnosed in-process.
 
-    .venv/bin/python bench/bench_diagnose_solid.py --seeds 3 --out /tmp/bench_solid
+    .venv/bin/python bench/bench_diagnose_solid.py --seeds 3 --out /tmp/bench_solid [--baseline neo_hookean]
 Prints per dataset the finding, gain, z, location error and CPU seconds, then the rates."""
 import argparse
 import json
@@ -37,6 +37,7 @@ def main():
     p = argparse.ArgumentParser()
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--out", default="/tmp/bench_diagnose_solid")
+    p.add_argument("--baseline", default="linear", choices=["linear", "neo_hookean"], help="diagnose.solid.baseline")
     a = p.parse_args()
     from ddsim.diagnose.solid import run
     from rig.virtual.tissue import true_truth
@@ -50,7 +51,7 @@ def main():
             paths = dataset(root, seed, eff)
             from ddsim.io import read_bundle
             t = time.process_time()
-            doc = run([read_bundle(q) for q in paths], {}, str(root / "d.json"), str(root / "d.md"), str(root / "plots"),
+            doc = run([read_bundle(q) for q in paths], {"solid": {"baseline": a.baseline}}, str(root / "d.json"), str(root / "d.md"), str(root / "plots"),
                       str(root / "tet.vtu"))
             first = doc["findings"][0] if doc["findings"] else None
             err = None

@@ -147,6 +147,8 @@ $defs:
         type: object
         additionalProperties: false
         properties:
+          baseline: {description: "the homogeneous baseline material (linear: min_gain defaults to 0.3; neo_hookean: 0.15, measured not to hold the nulls yet, docs/diagnose.md)", enum: [linear, neo_hookean], default: linear}
+          depth_sigma_factor: {description: "sd of the marginalized per-frame disc depth offset, in units of the markers' position noise (0 = none)", type: number, minimum: 0}
           scan_radius_m: {type: array, items: {type: number, exclusiveMinimum: 0}, minItems: 1}
           scan_spacing_m: {type: number, exclusiveMinimum: 0}
           max_iter: {type: integer, minimum: 1}

@@ -121,3 +121,37 @@ def test_effects_leave_effect_free_worlds_alone():
     from rig.virtual.effects import EffectError
     with pytest.raises(EffectError, match="world.effects\\[0\\]: the truth already has an inclusion"):
         true_truth({**w, "truth": "foam_pillow", "effects": [{"cause": "heterogeneity"}]})
+
+
+def test_neohookean_stiffening_energy_derivatives():
+    """ddsim.diagnose.solid.nh_state (the diagnosis's Neo-Hookean + a mu s^2/4 stiffening, per-element
+    mu, lambda): gradient, Hessian and d f / d a against finite differences; a = 0 is
+    ddsim.tissue.neohookean's energy."""
+    from ddsim.diagnose import solid
+    from ddsim.tissue import fem, neohookean as nh
+    X, tets = fem.box_mesh((0.02, 0.02, 0.01), (2, 2, 1))
+    m = fem.tet_mesh(X, tets)
+    rng = np.random.default_rng(0)
+    x = X.ravel() + 1e-3 * rng.standard_normal(X.size)
+    mu, lam, a = 1e3 * (1 + rng.random(m.n_elements)), 3e3 * (1 + rng.random(m.n_elements)), 2.5
+    st = solid.nh_state(m, mu, lam, a, x)
+    d, h = 1e-4 * rng.standard_normal(X.size), 1e-4
+    p, q = solid.nh_state(m, mu, lam, a, x + h * d), solid.nh_state(m, mu, lam, a, x - h * d)
+    assert abs((p["psi"] - q["psi"]) / (2 * h) - st["f"] @ d) <= 1e-6 * abs(st["f"] @ d)
+    Hd = st["H"] @ d
+    assert np.abs((p["f"] - q["f"]) / (2 * h) - Hd).max() <= 1e-6 * np.abs(Hd).max()
+    pa, qa = solid.nh_state(m, mu, lam, a + 1e-5, x), solid.nh_state(m, mu, lam, a - 1e-5, x)
+    assert np.abs((pa["fe"] - qa["fe"]) / 2e-5 - st["fa"]).max() <= 1e-6 * np.abs(st["fa"]).max()
+    E, g, H = nh.energy_grad_hess(m, mu, lam, x)
+    s0 = solid.nh_state(m, mu, lam, 0.0, x)
+    assert np.isclose(s0["psi"], E, rtol=1e-12) and np.allclose(s0["f"], g, rtol=0, atol=1e-12 * np.abs(g).max())
+    assert abs(s0["H"] - H).max() <= 1e-12 * abs(H).max()
+
+
+def test_solid_settings_baseline_and_min_gain():
+    from ddsim.diagnose.solid import settings
+    assert settings({})["solid"]["baseline"] == "linear" and settings({})["min_gain"] == 0.3
+    assert settings({"solid": {"baseline": "neo_hookean"}})["min_gain"] == 0.15
+    assert settings({"min_gain": 0.2, "solid": {"baseline": "neo_hookean"}})["min_gain"] == 0.2
+    with pytest.raises(ValueError, match="diagnose.solid.baseline"):
+        settings({"solid": {"baseline": "stvk"}})

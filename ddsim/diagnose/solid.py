@@ -2,7 +2,10 @@
 
 1. Baseline: homogeneous linear elasticity (E, nu), eq. (3)/(4), with the fitter's supports and
    disc contact (ddsim.tissue), fitted by Levenberg-Marquardt to the markers and probe forces of
-   every touching frame of the fitting pokes (it covers no candidate cause).
+   every touching frame of the fitting pokes (it covers no candidate cause). Option
+   `solid.baseline: neo_hookean`: the homogeneous compressible Neo-Hookean instead (Newton per frame,
+   contact sets held), with NH-based extensions (ball scaling mu, lambda; stiffening a mu s^2 / 4);
+   measured not to lower the nulls' stiffening gain (docs/diagnose.md), so not the default.
 2. Residuals per marker and per frame (plots: a map on the surface markers, force vs depth).
 3. Candidates, each a real model change with one extra parameter, neutral at zero:
    - heterogeneity: E x k inside a ball (centre, radius from a scan), k free;
@@ -35,12 +38,13 @@ DESCRIPTIONS = {
     "strain_stiffening": "E_e = E (1 + a |eps_e|^2) from each element's current linear strain (secant law), a >= 0 free",
     "force_sensor_offset": "a constant bias b (N) added to the simulated probe force",
 }
-# min_gain 0.3, not the cloth's 0.15: the linear baseline misses the effect-free world's own
-# nonlinearity (Neo-Hookean geometry, contact growth) and the coarse mesh's error, which the
-# stiffening extension partly absorbs (null: 21% gain, z 2.7; alpha 3: 45%, z 2.9)
-DEFAULTS = {"alpha": 1e-3, "min_gain": 0.3, "z": 2.5, "max_findings": 2, "bootstrap": 400, "seed": 0,
-            "solid": {"scan_radius_m": [0.015, 0.025], "scan_spacing_m": 0.01, "max_iter": 12, "cv_iter": 3, "top_balls": 2, "depth_sigma_factor": 1.0,
-                      "candidates": list(CANDIDATES)}}
+# min_gain: the stage default 0.15 on the Neo-Hookean baseline (it covers the effect-free world's
+# own nonlinearity); 0.3 on the linear one, which misses it and the stiffening extension partly
+# absorbs (null: 21% gain, z 2.7; alpha 3: 45%, z 2.9)
+MIN_GAIN = {"neo_hookean": 0.15, "linear": 0.3}
+DEFAULTS = {"alpha": 1e-3, "min_gain": None, "z": 2.5, "max_findings": 2, "bootstrap": 400, "seed": 0,
+            "solid": {"baseline": "linear", "scan_radius_m": [0.015, 0.025], "scan_spacing_m": 0.01, "max_iter": 12,
+                      "cv_iter": 3, "top_balls": 2, "depth_sigma_factor": 1.0, "candidates": list(CANDIDATES)}}
 BOUNDS = {"log_E": (0.0, np.log(1e9)), "logit_2nu": lin.Q_NU_BOUNDS, "log_k": (np.log(0.2), np.log(30.0)),
           "a": (0.0, 1e4), "b_N": (-5.0, 5.0)}
 PARAM = {"heterogeneity": "log_k", "strain_stiffening": "a", "force_sensor_offset": "b_N"}
@@ -52,6 +56,10 @@ def settings(cfg):
     cfg = cfg or {}
     out = {k: cfg.get(k, v) for k, v in DEFAULTS.items() if k != "solid"}
     out["solid"] = {**DEFAULTS["solid"], **(cfg.get("solid") or {})}
+    if out["solid"]["baseline"] not in MIN_GAIN:
+        raise ValueError(f"diagnose.solid.baseline: {out['solid']['baseline']!r} is not one of {', '.join(MIN_GAIN)}")
+    if out["min_gain"] is None:
+        out["min_gain"] = MIN_GAIN[out["solid"]["baseline"]]
     unknown = sorted(set(out["solid"]["candidates"]) - set(CANDIDATES))
     if unknown:
         raise ValueError(f"diagnose.solid.candidates: {unknown[0]!r} is not one of {', '.join(CANDIDATES)}")
@@ -67,6 +75,7 @@ class Spec:
     theta: np.ndarray
     causes: tuple = ()
     ball: tuple | None = None
+    model: str = "linear"               # the baseline material: "linear" or "neo_hookean"
 
     def names(self):
         return ["log_E", "logit_2nu"] + [PARAM[c] for c in self.causes]
@@ -75,7 +84,8 @@ class Spec:
         return float(self.theta[2 + self.causes.index(cause)]) if cause in self.causes else default
 
     def extend(self, cause, value=0.0, ball=None):
-        return Spec(np.append(self.theta, value), self.causes + (cause,), ball if ball is not None else self.ball)
+        return Spec(np.append(self.theta, value), self.causes + (cause,), ball if ball is not None else self.ball,
+                    self.model)
 
     def bounds(self):
         b = np.array([BOUNDS[n] for n in self.names()], float)
@@ -84,6 +94,9 @@ class Spec:
     def to_json(self):
         E, nu = lin.params(self.theta[:2], 1)
         out = {"E_Pa": float(E[0]), "nu": float(nu[0])}
+        if self.model == "neo_hookean":
+            mu, lam = lame(E[0], nu[0])
+            out.update({"mu_Pa": float(mu), "lambda_Pa": float(lam)})
         if "heterogeneity" in self.causes:
             out.update({"stiffness_factor": float(np.exp(self.get("heterogeneity"))),
                         "center_m": [float(c) for c in self.ball[0]], "radius_m": float(self.ball[1])})
@@ -105,6 +118,7 @@ class FrameSol:
     vN: np.ndarray          # (n, 12) d(f_e)/d logit 2nu
     q: np.ndarray           # (n,) |eps_e|^2
     mult: np.ndarray        # (n,) 1 + a q_e
+    va: np.ndarray          # (n, 12) d(f_e)/d a (the stiffening parameter)
     iterations: int = 0
 
 
@@ -152,6 +166,125 @@ def _lu(A, symmetric):
     return factorize(A) if symmetric else spla.splu(A, permc_spec="MMD_AT_PLUS_A")
 
 
+# --- the Neo-Hookean baseline ----------------------------------------------------------------------
+#   psi = mu/2 (s + a s^2 / 2) + lambda/2 (ln J)^2,  s = I1 - 3 - 2 ln J  (>= 0, 0 at rest)
+# a = 0: the compressible Neo-Hookean of ddsim.tissue.neohookean (mu/2 (I1 - 3) - mu ln J = mu/2 s);
+# a > 0: a material stiffening on the same invariant (the quadratic term of any convex stiffening
+# law g(s) with g(0) = g'(0) = 0, e.g. the exponential of Fung/Bickel); mu, lambda per element
+# (the heterogeneity's ball scales both). The energy is linear in (mu, lambda) at fixed a.
+
+def lame(E, nu):
+    """(mu, lambda) of the small-strain (E, nu): the Neo-Hookean's linearization at rest."""
+    return E / (2 * (1 + nu)), E * nu / ((1 + nu) * (1 - 2 * nu))
+
+
+def nh_state(mesh, mu, lam, a, x, hessian=True):
+    """Energy, element forces and their parameter derivatives, and the Hessian at positions x
+    (3V,): dict with psi (total), f (3V,), fe, fmu, flam, fa (n, 12: d f_e / d mu_e, / d lambda_e,
+    / d a at the element's own mu), H (sparse, symmetric) or None; None when an element inverts."""
+    from ddsim.tissue import neohookean as nh
+    n = mesh.n_elements
+    F = nh.deformation_gradient(mesh, x)
+    J = np.linalg.det(F)
+    if np.any(J <= 0):
+        return None
+    mu = np.broadcast_to(np.asarray(mu, float), (n,))
+    lam = np.broadcast_to(np.asarray(lam, float), (n,))
+    lnJ = np.log(J)
+    Fi = np.linalg.inv(F)
+    FiT = np.swapaxes(Fi, 1, 2)
+    s = np.einsum("nij,nij->n", F, F) - 3.0 - 2.0 * lnJ
+    psi = float(np.sum(mesh.vol * (0.5 * mu * (s + 0.5 * a * s ** 2) + 0.5 * lam * lnJ ** 2)))
+    D = F - FiT                                                    # (1/2) ds/dF
+    g1 = 1.0 + a * s
+
+    def forces(P):
+        return (mesh.vol[:, None, None] * np.einsum("nij,naj->nai", P, mesh.grads)).reshape(n, 12)
+
+    fmu = forces(g1[:, None, None] * D)
+    flam = forces(lnJ[:, None, None] * FiT)
+    fa = forces((mu * s)[:, None, None] * D)
+    fe = mu[:, None] * fmu + lam[:, None] * flam
+    f = np.bincount(mesh.dofs.ravel(), fe.ravel(), minlength=3 * mesh.n_vertices)
+    out = {"psi": psi, "f": f, "fe": fe, "fmu": fmu, "flam": flam, "fa": fa, "H": None}
+    if hessian:
+        # dP/dF = mu (1 + a s) (I + Fi_jk Fi_li) + 2 a mu D (x) D + lam (FiT (x) FiT - ln J Fi_jk Fi_li)
+        FF = np.einsum("njk,nli->nijkl", Fi, Fi).reshape(n, 9, 9)
+        Dv, Tv = D.reshape(n, 9), FiT.reshape(n, 9)
+        c = mu * g1
+        A = (c[:, None, None] * np.eye(9)[None] + (c - lam * lnJ)[:, None, None] * FF
+             + (2 * a * mu)[:, None, None] * np.einsum("ni,nj->nij", Dv, Dv)
+             + lam[:, None, None] * np.einsum("ni,nj->nij", Tv, Tv))
+        G = nh._dF_dx(mesh)
+        out["H"] = mesh.assemble(mesh.vol[:, None, None] * np.matmul(np.swapaxes(G, 1, 2), np.matmul(A, G)))
+    return out
+
+
+def element_lame(spec: Spec, n):
+    E0, nu = element_moduli(spec, n)
+    mu, lam = lame(E0, nu)
+    return mu, lam, nu
+
+
+def solve_frame_nh(body, e, fr, spec: Spec, active, u0, red, tol=1e-9, max_iter=30):
+    """Equilibrium of one frame under the Neo-Hookean (+ stiffening) material with the frame's
+    contact set held: Newton on the reduced coordinates with an Armijo line search on the energy,
+    from u0 (else the linear state at the same small-strain moduli)."""
+    mesh = body.mesh
+    X = body.X.ravel()
+    mu, lam, nu = element_lame(spec, mesh.n_elements)
+    a = spec.get("strain_stiffening")
+    Rf, RfT = red.Rf, red.RfT
+    if u0 is None:
+        E0, _ = element_moduli(spec, mesh.n_elements)
+        A, rhs = red.reduce(mesh.stiffness(E0, nu))
+        y = _lu(A, True).solve(rhs)
+    else:
+        y = RfT @ np.asarray(u0, float).ravel()
+    u = red.u_g + Rf @ y
+    st = nh_state(mesh, mu, lam, a, X + u)
+    t_, it = 1.0, 0
+    while st is None and t_ > 1e-3:             # the linear start inverted an element: scale it back
+        t_ *= 0.5
+        y = t_ * y
+        u = red.u_g + Rf @ y
+        st = nh_state(mesh, mu, lam, a, X + u)
+    if st is None:
+        raise RuntimeError(f"{e.name} frame {fr.index}: no non-inverted start")
+    while True:
+        g = RfT @ st["f"]
+        lu = _lu(RfT @ st["H"] @ Rf, True)
+        if it >= max_iter:
+            break
+        dy = -lu.solve(g)
+        step = float(np.abs(dy).max()) / max(float(np.abs(u).max()), 1e-12)
+        if step < tol:
+            break
+        slope, t = float(g @ dy), 1.0
+        for _ in range(30):
+            yn = y + t * dy
+            sn = nh_state(mesh, mu, lam, a, X + red.u_g + Rf @ yn, hessian=False)
+            if sn is not None and (sn["psi"] <= st["psi"] + 1e-4 * t * slope
+                                   or abs(sn["psi"] - st["psi"]) <= 1e-13 * abs(st["psi"])):
+                break
+            t *= 0.5
+        y = yn
+        u = red.u_g + Rf @ y
+        st = nh_state(mesh, mu, lam, a, X + u)
+        it += 1
+        if step * t < tol:
+            g = RfT @ st["f"]
+            lu = _lu(RfT @ st["H"] @ Rf, True)
+            break
+    # d f_e / d logit 2nu at fixed E: nu = sigmoid(q) / 2, mu = E / (2 (1 + nu)), lambda = E nu / ((1 + nu)(1 - 2 nu))
+    dnu = nu * (1 - 2 * nu)
+    dlmu = -1.0 / (1 + nu)
+    dllam = 1.0 / nu - 1.0 / (1 + nu) + 2.0 / (1 - 2 * nu)
+    vN = dnu * (dlmu * mu[:, None] * st["fmu"] + dllam * lam[:, None] * st["flam"])
+    force = nl.contact_force(st["f"], fr, active) + spec.get("force_sensor_offset")
+    n = mesh.n_elements
+    return FrameSol(u.reshape(-1, 3), force, red, lu, st["H"], st["fe"], vN, np.zeros(n), np.ones(n), st["fa"], it)
+
 def solve_frame(body, e, fr, spec: Spec, active, u0=None, red=None, tol=1e-10, max_iter=30):
     """Equilibrium of one frame under the spec's material with the frame's contact set held:
     linear (one solve) or the secant stiffening law by Newton from u0 (else the linear state)."""
@@ -161,6 +294,8 @@ def solve_frame(body, e, fr, spec: Spec, active, u0=None, red=None, tol=1e-10, m
     if red is None:
         red = bc.reduction(mesh.n_vertices, nl._rows(body.X, e, fr, active, 1.0))
         red.RfT = red.Rf.T.tocsr()
+    if spec.model == "neo_hookean":
+        return solve_frame_nh(body, e, fr, spec, active, u0, red, max_iter=max_iter)
     RfT = red.RfT
     u = None
     if u0 is not None and a != 0.0:
@@ -198,7 +333,7 @@ def solve_frame(body, e, fr, spec: Spec, active, u0=None, red=None, tol=1e-10, m
             lu = _lu(RfT @ T @ red.Rf, False)
             break
     force = nl.contact_force(f, fr, active) + spec.get("force_sensor_offset")
-    return FrameSol(u.reshape(-1, 3), force, red, lu, T, vE, vN, q, mult, it)
+    return FrameSol(u.reshape(-1, 3), force, red, lu, T, vE, vN, q, mult, vE * (q / mult)[:, None], it)
 
 
 def response(body, e, fr, sol: FrameSol, active, dF):
@@ -260,12 +395,13 @@ def parameter_forces(body, spec: Spec, sol: FrameSol):
         if c == "heterogeneity":
             k, frac = np.exp(spec.get("heterogeneity")), spec.ball[2]
             w.append(k * frac / (1.0 + (k - 1.0) * frac))                # d log E_e / d log k
-        elif c == "strain_stiffening":
-            w.append(sol.q / sol.mult)                                  # d log E_e / d a
         else:
-            w.append(np.zeros(n))
+            w.append(np.zeros(n))                                       # stiffening: below; offset: 0
     F = _scatter(mesh, sol.vE, np.column_stack(w))
     vN = np.bincount(mesh.dofs.ravel(), sol.vN.ravel(), minlength=3 * mesh.n_vertices)
+    if "strain_stiffening" in spec.causes:
+        j = 1 + spec.causes.index("strain_stiffening")
+        F[:, j] = np.bincount(mesh.dofs.ravel(), sol.va.ravel(), minlength=3 * mesh.n_vertices)
     return np.hstack([F[:, :1], vN[:, None], F[:, 1:]])
 
 
@@ -395,20 +531,24 @@ def lm_fit(data, spec, names=None, max_iter=12, tol=1e-6):
     return spec, cost, ev
 
 
-def fit_baseline(data, depth_factor=1.0):
-    """Homogeneous linear (E, nu): a scale search for E, the contact sets there, then LM."""
+def fit_baseline(data, depth_factor=1.0, model="linear"):
+    """Homogeneous (E, nu) of the baseline material: a scale search for E and LM on the linear
+    model, the contact sets there; the Neo-Hookean (same small-strain moduli) refitted from it by
+    LM; then the depth-noise whitening at the fit and LM again."""
     th0 = lin.q_of(1e4, 0.3, 1)
-    spec = Spec(th0)
+    spec = Spec(th0, model="linear")
     find_active(data, spec)
     best = None
     for f in (0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0):
-        s = Spec(th0 + np.array([np.log(f), 0.0]))
+        s = Spec(th0 + np.array([np.log(f), 0.0]), model="linear")
         r = evaluate(data, s, jacobian=False).r
         if best is None or r @ r < best[0]:
             best = (float(r @ r), s)
     spec, cost, ev = lm_fit(data, best[1])
     find_active(data, spec)                 # the contact sets at the fitted nu
     data.cache.clear()
+    if model != "linear":
+        spec, cost, ev = lm_fit(data, replace(spec, model=model))
     depth_whitening(data, spec, depth_factor)
     return lm_fit(data, spec)
 
@@ -457,12 +597,17 @@ def candidate_columns(data, spec, balls, causes):
     F = np.column_stack([b[2] for b in balls]) if balls else np.zeros((mesh.n_elements, 0))
 
     def extra(e, fr, sol, act):
-        G = element_columns(data.body, e, fr, sol, act)
+        W, sel = adjoint(data.body, e, fr, sol, act)
+        m3 = 3 * int(sel.sum())
         cols = []
         if "heterogeneity" in causes:
+            G = np.einsum("nko,nk->on", W[mesh.dofs], sol.vE)
+            G[:m3] = e.project_rows(G[:m3], sel)
             cols.append(G @ F)
-        if "strain_stiffening" in causes:
-            cols.append(G @ sol.q[:, None])        # d log E_e / d a at a = 0 (or the current a's secant)
+        if "strain_stiffening" in causes:          # d r / d a at the current state
+            c = np.einsum("nko,nk->o", W[mesh.dofs], sol.va)[:, None]
+            c[:m3] = e.project_rows(c[:m3], sel)
+            cols.append(c)
         if "force_sensor_offset" in causes:
             col = np.zeros((G.shape[0], 1))
             col[-len(fr.discs):, 0] = 1.0 / e.sigma_force(fr.force)
@@ -602,10 +747,11 @@ def diagnose(bundles, cfg=None, tet_path=None):
     if len(exps) < 2:
         raise ValueError(f"diagnose: leave-one-poke-out needs at least two fitting pokes, found {len(exps)}")
     data = Data(body, exps)
-    log(f"solid baseline: homogeneous linear on {len(exps)} pokes, {len(data.frames())} frames, "
+    model = opts["solid"]["baseline"]
+    log(f"solid baseline: homogeneous {model} on {len(exps)} pokes, {len(data.frames())} frames, "
         f"{body.mesh.n_elements} elements")
     t0 = time.process_time()
-    spec, cost, ev = fit_baseline(data, float(opts["solid"]["depth_sigma_factor"]))
+    spec, cost, ev = fit_baseline(data, float(opts["solid"]["depth_sigma_factor"]), model)
     base_spec, base_ev, base_cost = spec, ev, cost
     baseline_seconds = time.process_time() - t0
     log(f"baseline: {spec.to_json()}, whitened SSE {cost:.1f} over {len(ev.r)} rows ({baseline_seconds:.1f} s CPU)")
@@ -631,11 +777,11 @@ def diagnose(bundles, cfg=None, tet_path=None):
     final_ev = evaluate(data, spec, jacobian=False)
     doc = {
         "specimen": fitb[0].specimen.get("name", ""), "kind": "solid",
-        "baseline": {"model": "linear", "options": {"homogeneous": True, "linear": True}, "covers": [],
+        "baseline": {"model": model, "options": {"homogeneous": True, "linear": model == "linear"}, "covers": [],
                      "parameters": base_spec.to_json(), "fit_seconds": baseline_seconds,
                      "whitened_sse": base_cost, "rows": n_obs},
         "experiments": [e.name for e in exps], "elements": int(body.mesh.n_elements),
-        "folds": len(exps), "heldout_scheme": "leave one poke out",
+        "folds": len(exps), "heldout_scheme": "leave one poke out", "min_gain": float(opts["min_gain"]),
         "robust": {"loss": "squares", "n_downweighted": 0, "downweighted": [], "force_repairs": []},
         "findings": [_finding_json(f) for f in findings],
         "result": "none" if not findings else [f["cause"] for f in findings],
@@ -721,7 +867,7 @@ def plots(plots_dir, doc, ctx):
     for ax, e in zip(axes[0], data.exps):
         d = np.array([fr.depth for fr in e.frames]) * 1e3
         ax.plot(d, [fr.force.sum() for fr in e.frames], "k.-", label="measured")
-        ax.plot(d, [base[(e.name, fr.index)].force.sum() for fr in e.frames], "C1-", label="baseline linear")
+        ax.plot(d, [base[(e.name, fr.index)].force.sum() for fr in e.frames], "C1-", label=f"baseline {doc['baseline']['model']}")
         ax.plot(d, [final[(e.name, fr.index)].force.sum() for fr in e.frames], "C0--", label=f"final: {label}")
         ax.set_title(e.name, fontsize=9)
         ax.set_xlabel("depth (mm)")
@@ -741,7 +887,8 @@ def markdown(doc, plot_paths):
     import os
     b = doc["baseline"]["parameters"]
     L = [f"# Diagnosis: {doc['specimen']} (solid)", "",
-         f"Baseline: homogeneous linear, E = {b['E_Pa']:.4g} Pa, nu = {b['nu']:.3f}, on {len(doc['experiments'])} pokes "
+         f"Baseline: homogeneous {doc['baseline']['model']}, E = {b['E_Pa']:.4g} Pa, nu = {b['nu']:.3f} "
+         f"(small-strain), min_gain {doc['min_gain']:g}, on {len(doc['experiments'])} pokes "
          f"({doc['elements']} elements); held out: {doc['heldout_scheme']}.", "",
          f"Result: **{doc['result'] if doc['result'] == 'none' else ', '.join(doc['result'])}**", "",
          f"Held-out error: {doc['heldout_error_mm']['baseline']:.3f} -> {doc['heldout_error_mm']['final']:.3f} mm, "
