@@ -3,7 +3,10 @@ effect-free world and one world per hidden cause (magnitude drawn in SOLID_RANGE
 pokes as tests/test_diagnose_solid.py, captured, tetrahedralized and diagnosed in-process.
 
     .venv/bin/python bench/bench_diagnose_solid.py --seeds 3 --out /tmp/bench_solid [--baseline neo_hookean]
-Prints per dataset the finding, gain, z, location error and CPU seconds, then the rates."""
+        [--world-elements 10000 --fit-elements 5000 --min-gain 0.15]
+(the test's world has 3,000 elements, its fit mesh asks for 2,500 (~1,500); a 10,000-element world
+costs ~160 s CPU to capture against ~17 s; bench/measure_solid_null_mesh.py measures the null's
+excess against both.) Prints per dataset the finding, gain, z, location error and CPU seconds, then the rates."""
 import argparse
 import json
 import sys
@@ -20,16 +23,17 @@ from test_diagnose_solid import POKES, TET, world  # noqa: E402
 from rig.virtual.effects import draw_effect  # noqa: E402
 
 
-def dataset(root, seed, effects):
+def dataset(root, seed, effects, world_elements=None, fit_elements=None):
     from ddsim.tetrahedralize import run as tet_run
     from rig.virtual.tissue import capture
     paths = []
     for name, exp in POKES.items():
-        spec = {"name": root.name, "kind": "solid", "world": world(seed, effects),
+        w = world(seed, effects)
+        spec = {"name": root.name, "kind": "solid", "world": {**w, "elements": world_elements or w["elements"]},
                 "experiment": {"name": name, "type": "probe", **exp}}
         capture(spec, str(root / "measured" / name), plot=False)
         paths.append(str(root / "measured" / name))
-    tet_run(paths, TET, str(root / "tet.vtu"), str(root / "q.json"), str(root / "tet.png"))
+    tet_run(paths, {**TET, "elements": fit_elements or TET["elements"]}, str(root / "tet.vtu"), str(root / "q.json"), str(root / "tet.png"))
     return paths
 
 
@@ -38,6 +42,9 @@ def main():
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--out", default="/tmp/bench_diagnose_solid")
     p.add_argument("--baseline", default="linear", choices=["linear", "neo_hookean"], help="diagnose.solid.baseline")
+    p.add_argument("--world-elements", type=int, default=None, help="the world's elements (default the test's 3,000)")
+    p.add_argument("--fit-elements", type=int, default=None, help="tetrahedralize.elements (default the test's 2,500)")
+    p.add_argument("--min-gain", type=float, default=None, help="diagnose.min_gain (default the solid one)")
     a = p.parse_args()
     from ddsim.diagnose.solid import run
     from rig.virtual.tissue import true_truth
@@ -48,15 +55,15 @@ def main():
             eff = [draw_effect(cause, int(rng.integers(1 << 30)), kind="solid")] if cause else []
             seed = 800 + 10 * k + (0 if cause is None else 1 if cause == "heterogeneity" else 2)
             root = Path(a.out) / f"{cause or 'null'}-{k}"
-            paths = dataset(root, seed, eff)
+            paths = dataset(root, seed, eff, a.world_elements, a.fit_elements)
             from ddsim.io import read_bundle
             t = time.process_time()
-            doc = run([read_bundle(q) for q in paths], {"solid": {"baseline": a.baseline}}, str(root / "d.json"), str(root / "d.md"), str(root / "plots"),
+            doc = run([read_bundle(q) for q in paths], {"solid": {"baseline": a.baseline}, "min_gain": a.min_gain}, str(root / "d.json"), str(root / "d.md"), str(root / "plots"),
                       str(root / "tet.vtu"))
             first = doc["findings"][0] if doc["findings"] else None
             err = None
             if first and first["cause"] == "heterogeneity" and cause == "heterogeneity":
-                c = np.asarray(true_truth(world(seed, eff))["inclusion"]["center_m"])
+                c = np.asarray(true_truth(world(seed, eff))["inclusion"]["center_m"])   # the centre is the seed's
                 err = float(np.linalg.norm(np.asarray(first["location"]["center_m"]) - c))
             rows.append({"hidden": cause, "magnitude": eff[0]["magnitude"] if eff else None,
                          "found": first["cause"] if first else "none", "gain": first["gain"] if first else None,

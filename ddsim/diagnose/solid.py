@@ -609,7 +609,7 @@ def candidate_columns(data, spec, balls, causes):
             c[:m3] = e.project_rows(c[:m3], sel)
             cols.append(c)
         if "force_sensor_offset" in causes:
-            col = np.zeros((G.shape[0], 1))
+            col = np.zeros((W.shape[-1], 1))       # (rows, 1); G exists only with heterogeneity
             col[-len(fr.discs):, 0] = 1.0 / e.sigma_force(fr.force)
             cols.append(col)
         return np.hstack(cols)
