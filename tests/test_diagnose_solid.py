@@ -30,6 +30,10 @@ LOCATION_TOL_M = 0.02           # the found ball's centre from the inclusion's (
 WEAK = {
     "heterogeneity": "leave-one-poke-out barely predicts the poke over the inclusion from the others: measured "
                      "gain 3-19% (z 0.4-1.9) at factors 4-6, below the 15% / z 2.5 bar",
+    # fTetWild's fitting mesh differs between runs (its issue #72), and so does this verdict: on the
+    # same bundles, gains 26-45%, z 2.1-3.2 (found on three runs of four)
+    "strain_stiffening": "mesh-dependent: on the same bundles the stiffening gain is 26-45% (z 2.1-3.2) across "
+                         "fTetWild's meshes, across the 30% / z 2.5 bar",
 }
 
 
@@ -155,3 +159,13 @@ def test_solid_settings_baseline_and_min_gain():
     assert settings({"min_gain": 0.2, "solid": {"baseline": "neo_hookean"}})["min_gain"] == 0.2
     with pytest.raises(ValueError, match="diagnose.solid.baseline"):
         settings({"solid": {"baseline": "stvk"}})
+
+
+def test_hidden_stiffening_ranks_first(run):
+    """What holds on every fitting mesh so far: with stiffening hidden, its extension predicts the
+    held-out pokes better than the baseline and better than any other candidate (round 1)."""
+    _, _, docs = run
+    tested = [c for c in docs["hide-strain_stiffening"]["rounds"][0]["candidates"] if c.get("tested")]
+    best = max(tested, key=lambda c: c["heldout"]["gain"])
+    assert best["cause"] == "strain_stiffening" and best["heldout"]["gain"] > 0.1, \
+        [(c["cause"], c["heldout"]["gain"]) for c in tested]
