@@ -96,10 +96,15 @@ if __name__ == "__main__":
     for model in [m for m in a.models.split(",") if m]:
         clock.t.clear()
         clock.newton = 0
-        w0, c0 = time.perf_counter(), time.process_time()
+        kids = lambda: sum(resource.getrusage(resource.RUSAGE_CHILDREN)[:2])  # noqa: E731 (reaped workers)
+        w0, c0, k0 = time.perf_counter(), time.process_time(), kids()
         res, exps, _ = F.fit_model(fitb, model, div, fc.get("max_knots", 3), fc.get("max_iter", 40), step,
                                    coarse=a.coarse, threads=a.threads)
-        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+        wall, cpu, workers = time.perf_counter() - w0, time.process_time() - c0, kids() - k0
+        if workers > 0:
+            # the worker processes' solves are not in the wrapped counters below (main process only)
+            print(f"    {model}: main process {cpu:.1f} s CPU + worker processes {workers:.1f} s CPU")
+            cpu += workers
         V = exps[0].scene.model.mesh.n_vertices
         ev, so, se, ba = clock.get("evaluate"), clock.get("solve"), clock.get("sensitivities"), clock.get("basis")
         sims = sum(s.get("evaluations", 0) for s in res["stages"])
@@ -109,7 +114,7 @@ if __name__ == "__main__":
         print(f"    static solves {so[1]:.1f} s CPU ({so[2]} frame solves, {clock.newton} Newton iterations), "
               f"sensitivities {se[1] + ba[1]:.1f} s CPU ({se[2]} frames; dg/dc {ba[1]:.1f} s), "
               f"IPOPT + residuals + the rest {cpu - so[1] - se[1] - ba[1]:.1f} s CPU"
-              f"{' (threads overlap: the split is approximate)' if a.threads > 1 else ''}; "
+              f"{' (worker processes: the split covers the main process only)' if a.threads > 1 else ''}; "
               f"{sims} simulations (parameter vectors evaluated, {ev[2]} calls)")
         for s in res["stages"]:
             if not s.get("skipped"):

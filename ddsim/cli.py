@@ -100,7 +100,7 @@ def parser():
     s.add_argument("--posterior", required=True, help="posterior npz")
     s.add_argument("--tets", help="solid specimens: the tet mesh (results/{specimen}/tet.vtu)")
     s.add_argument("--plots", required=True, help="folder for the plots")
-    s.add_argument("--threads", type=int, default=1, help="cloth: experiments simulated concurrently (default 1)")
+    s.add_argument("--threads", type=int, default=1, help="cloth: experiments simulated concurrently, in worker processes (default 1)")
     s.add_argument("bundles", nargs="+", help="bundle folders")
     s.set_defaults(func=cmd_fit)
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import os
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
+import multiprocessing
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -47,7 +47,8 @@ class Problem:
     # for a first-order prediction of the next solve's start (fewer Newton iterations)
     _at: dict = field(default_factory=dict, repr=False)
     _tangent: dict = field(default_factory=dict, repr=False)
-    threads: int = 1                  # experiments simulated concurrently
+    threads: int = 1                  # experiments simulated concurrently (worker processes)
+    _pool: object = field(default=None, repr=False, compare=False)
 
     def forget(self):
         """Drop this problem's cached frames (the cache may hold other stages' too)."""
@@ -102,16 +103,44 @@ class Problem:
         sig = self._signature()
         run = lambda e: self._experiment(e, q, vals, sig, jacobian)  # noqa: E731
         if self.threads > 1 and len(self.experiments) > 1:
-            # experiments are independent (own scene, own frames, own cache keys); the sparse
-            # factorizations, most of a solve's time, release the GIL
-            with ThreadPoolExecutor(min(self.threads, len(self.experiments))) as pool:
-                parts = list(pool.map(run, self.experiments))
+            parts = self._in_processes(q, vals, sig, jacobian)
         else:
             parts = [run(e) for e in self.experiments]
         r = np.concatenate([p[0] for p in parts])
         if not jacobian:
             return r, None
         return r, np.concatenate([p[1] for p in parts])
+
+    def _in_processes(self, q, vals, sig, jacobian):
+        """The experiments' evaluations in forked worker processes: experiments are independent (own
+        scene, frames and cache keys), but threads gained only 1.17x (numpy's assembly holds the
+        GIL). A worker holds the experiments as they were at the fork and gets with each call
+        what changes: the parameters, the frames' warm starts and predictors, the variable-
+        projection offset; the same arithmetic as in one process, so the same bits."""
+        global _WORKER_EXPERIMENTS
+        if self._pool is None:
+            _WORKER_EXPERIMENTS = self.experiments
+            self._pool = multiprocessing.get_context("fork").Pool(min(self.threads, len(self.experiments)))
+        tasks = []
+        for i, e in enumerate(self.experiments):
+            keys = [(e.name, f) for f in range(e.n_frames)]
+            part = [{k: d[k] for k in keys if k in d} for d in (self.cache, self._at, self._tangent)]
+            tasks.append((i, self.curves, self.values, self.free, q, vals, sig, jacobian, *part, e.offset))
+        parts = []
+        for e, (r, J, cache, at, tangent, offset) in zip(self.experiments, self._pool.map(_worker_experiment, tasks)):
+            self.cache.update(cache)
+            self._at.update(at)
+            self._tangent.update(tangent)
+            e.offset = offset
+            parts.append((r, J))
+        return parts
+
+    def close(self):
+        """Stop the worker processes (if any)."""
+        if self._pool is not None:
+            self._pool.terminate()
+            self._pool.join()
+            self._pool = None
 
     def _experiment(self, e, q, vals, sig, jacobian):
         """One experiment's weighted residuals (and Jacobian rows), its frames solved in order."""
@@ -163,6 +192,19 @@ class Problem:
         if e.proj is not None:
             dp = np.einsum("dk,pkq->pdq", e.proj[1], dp)
         return (dp, dx) if return_dx else dp
+
+
+_WORKER_EXPERIMENTS = None      # a worker's copy of the experiments (set before the fork)
+
+
+def _worker_experiment(task):
+    """One experiment's evaluation in a worker: (r, J, its cache, predictors, offset)."""
+    i, curves, values, free, q, vals, sig, jacobian, cache, at, tangent, offset = task
+    e = _WORKER_EXPERIMENTS[i]
+    e.offset = offset
+    p = Problem([e], curves, values, free, cache, _at=at, _tangent=tangent)
+    r, J = p._experiment(e, q, vals, sig, jacobian)
+    return r, J, p.cache, p._at, p._tangent, e.offset
 
 
 class BudgetExceeded(RuntimeError):
@@ -561,6 +603,7 @@ def fit_model(bundles, model_name, divisions=12, max_knots=3, max_iter=40, frame
         if cost is None:
             cost, hist = fit_stage(p, max_knots, max_iter)
         p.evaluate(p.pack(), jacobian=False)      # leave the cache at the fitted parameters
+        p.close()
         curves, values = p.curves, p.values
         stages.append({"stage": stage, "experiments": [e.name for e in sel], "cost": cost,
                        "evaluations": p.n_evals, "history": hist})

@@ -124,7 +124,8 @@ def test_fit_from_sparse_markers_with_gaps(tmp_path):
 
 
 def test_threads_and_multilevel(tmp_path):
-    """Experiments simulated in two threads give the serial residuals and Jacobian bit for bit; the
+    """Experiments simulated in two worker processes give the serial residuals and Jacobian bit for bit,
+    and the same warm starts and offsets; the
     multilevel fit (incremental on a coarse grid, refined on the fitting grid) ends at the fine
     grid's optimum: its cost is no worse than the direct fit's and its curve agrees within 2%."""
     from ddsim.fit import Problem, fit_model
@@ -141,10 +142,14 @@ def test_threads_and_multilevel(tmp_path):
     q = one.pack() + 0.05
     offsets = [np.copy(e.offset) for e in sel]        # the evaluation moves them (variable projection)
     r1, J1 = one.evaluate(q)
+    after = [np.copy(e.offset) for e in sel]
     for e, o in zip(sel, offsets):
         e.offset = o
     r2, J2 = two.evaluate(q)
+    two.close()
     assert np.array_equal(r1, r2) and np.array_equal(J1, J2)
+    assert all(np.array_equal(a, e.offset) for a, e in zip(after, sel))
+    assert all(np.array_equal(one.cache[k], two.cache[k]) for k in one.cache)
     multi, _, _ = fit_model(bundles, "stvk", divisions=8, max_knots=2, progress=False, coarse=4, threads=2)
     assert multi["meta"]["multilevel"]["coarse_divisions"] == 4
     c_direct, c_multi = direct["stages"][0]["cost"], multi["stages"][0]["cost"]
