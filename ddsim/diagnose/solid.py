@@ -38,9 +38,10 @@ DESCRIPTIONS = {
     "strain_stiffening": "E_e = E (1 + a |eps_e|^2) from each element's current linear strain (secant law), a >= 0 free",
     "force_sensor_offset": "a constant bias b (N) added to the simulated probe force",
 }
-# min_gain: the stage default 0.15 on the Neo-Hookean baseline (it covers the effect-free world's
-# own nonlinearity); 0.3 on the linear one, which misses it and the stiffening extension partly
-# absorbs (null: 21% gain, z 2.7; alpha 3: 45%, z 2.9)
+# min_gain: the stage default 0.15 on the Neo-Hookean baseline (built to cover the effect-free
+# world's own nonlinearity; measured since: its nulls gain as much, docs/diagnose.md); 0.3 on the
+# linear one: on nulls the stiffening extension gains 10-33% (the 3,000-element world's own
+# discretization, not the fit mesh), with it hidden 26-45%
 MIN_GAIN = {"neo_hookean": 0.15, "linear": 0.3}
 DEFAULTS = {"alpha": 1e-3, "min_gain": None, "z": 2.5, "max_findings": 2, "bootstrap": 400, "seed": 0,
             "solid": {"baseline": "linear", "scan_radius_m": [0.015, 0.025], "scan_spacing_m": 0.01, "max_iter": 12,
