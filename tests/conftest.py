@@ -1,6 +1,20 @@
-"""Shared test specimens."""
+"""Shared test specimens and helpers."""
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def run_snakemake(workdir, *targets, timeout=1800):
+    """The pipeline on `workdir`/config.yaml (replacing the embedded config), two cores, as a user runs it."""
+    exe = Path(sys.executable).with_name("snakemake")
+    cmd = [str(exe), "-s", str(REPO / "Snakefile"), "-d", str(workdir), "--configfile", str(workdir / "config.yaml"),
+           "--replace-workflow-config", "-c2", *targets]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
 
 
 def _box_pokes(depths):

@@ -19,6 +19,8 @@ import yaml
 
 from rig.virtual.effects import draw_effect
 
+from conftest import run_snakemake
+
 REPO = Path(__file__).resolve().parents[1]
 SEED = int(os.environ.get("DDSIM_TEST_SEED", "2012"))
 
@@ -73,10 +75,7 @@ def specimens():
 
 
 def snakemake(workdir, *targets):
-    exe = Path(sys.executable).with_name("snakemake")
-    cmd = [str(exe), "-s", str(REPO / "Snakefile"), "-d", str(workdir), "--configfile", str(workdir / "config.yaml"),
-           "--replace-workflow-config", "-c2", *targets]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=3000)
+    return run_snakemake(workdir, *targets, timeout=3000)
 
 
 @pytest.fixture(scope="module")

@@ -9,9 +9,6 @@ Small: a 3,000-element world, a ~1,500-element fit mesh, five pokes (20 mm disc)
 bench/bench_diagnose_solid.py runs more seeds."""
 import json
 import os
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,7 +16,8 @@ import yaml
 
 from rig.virtual.effects import draw_effect
 
-REPO = Path(__file__).resolve().parents[1]
+from conftest import run_snakemake
+
 SEED = int(os.environ.get("DDSIM_TEST_SEED", "2012"))
 POKES = {f"poke_0{i + 1}": {"probe_diameter_m": 0.02, "site_m": s, "depths_m": [0.002, 0.004, 0.006], "role": "fit"}
          for i, s in enumerate([[-0.025, -0.025], [0.025, -0.025], [-0.025, 0.025], [0.025, 0.025], [0.0, 0.0]])}
@@ -55,10 +53,7 @@ def specimens():
 
 
 def snakemake(workdir, *targets):
-    exe = Path(sys.executable).with_name("snakemake")
-    cmd = [str(exe), "-s", str(REPO / "Snakefile"), "-d", str(workdir), "--configfile", str(workdir / "config.yaml"),
-           "--replace-workflow-config", "-c2", *targets]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
+    return run_snakemake(workdir, *targets, timeout=1800)
 
 
 @pytest.fixture(scope="module")

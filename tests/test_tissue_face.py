@@ -5,13 +5,13 @@ validation. Checks the path works for the face shape (a layer glued on the skull
 the skin's normal), not the fits' accuracy at this size (docs/tissue.md)."""
 import json
 import math
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 import yaml
+
+from conftest import run_snakemake
 
 REPO = Path(__file__).resolve().parents[1]
 POKES = ["face_02", "face_04", "face_05", "face_13"]        # brow, left cheek (held out), inclusion, side
@@ -50,10 +50,7 @@ def test_face_example_config_has_48_examples_on_the_skin():
 
 
 def snakemake(workdir, *targets):
-    exe = Path(sys.executable).with_name("snakemake")
-    cmd = [str(exe), "-s", str(REPO / "Snakefile"), "-d", str(workdir), "--configfile", str(workdir / "config.yaml"),
-           "--replace-workflow-config", "-c2", *targets]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=1500)
+    return run_snakemake(workdir, *targets, timeout=1500)
 
 
 @pytest.mark.slow
