@@ -68,29 +68,60 @@ def bench(div, fit=True):
     secs = [r.seconds for r in fits]
     print(f"per-example LM fit: mean {np.mean(secs):.2f} s, max {np.max(secs):.2f} s over {len(secs)} examples "
           f"(iterations {[r.iterations for r in fits]})")
-    model = models.build_rbf(models.example_strains(body, fits), [r.q for r in fits], n, 2e-3)
-    e, fr = exps[0], exps[0].frames[-1]
+    strains = models.example_strains(body, fits)
     E0, nu0 = linear.params(q_ref, n)
-    act = linear.forward(body, e, fr, E0, nu0).active
+    e = exps[0]
+    act = linear.forward(body, e, e.frames[-1], E0, nu0).active
     t = time.perf_counter()
     reps = 5
     for _ in range(reps):
-        linear.forward(body, e, fr, E0, nu0, active=act)
+        linear.forward(body, e, e.frames[-1], E0, nu0, active=act)
     print(f"one linear static solve: {(time.perf_counter() - t) / reps * 1e3:.1f} ms")
-    for steps in (1, 2, 4):
-        times = []
-        for fr_ in e.frames:
-            t = time.perf_counter()
-            lsol = linear.forward(body, e, fr_, E0, nu0)
-            t_lin = time.perf_counter() - t
-            sol = nl.solve_data_driven(body, e, fr_, model, lsol.active, n_steps=steps,
-                                       u0=lsol.u if steps == 1 else None)
-            times.append(time.perf_counter() - t)
-            print(f"data-driven nonlinear static solve, {steps} increment(s), depth {fr_.depth * 1e3:.0f} mm: "
-                  f"{times[-1] * 1e3:.1f} ms incl. the {t_lin * 1e3:.0f} ms linear start ({sol.iterations} Newton iterations, {sol.extra['halvings']} "
-                  f"line-search halvings, converged {sol.extra['converged']}, last step "
-                  f"{sol.extra['last_step_rel']:.1e} of max |u|)")
+    for polynomial in ("constant", "none"):
+        model = models.build_rbf(strains, [r.q for r in fits], n, 2e-3, polynomial)
+        cold = []
+        for e in exps:              # every example frame, cold from the linear state (Newton, whole load)
+            for fr_ in e.frames:
+                t = time.perf_counter()
+                lsol = linear.forward(body, e, fr_, E0, nu0)
+                sol = nl.solve_data_driven(body, e, fr_, model, lsol.active, u0=lsol.u)
+                cold.append((time.perf_counter() - t, sol, fr_))
+        ms = np.array([c[0] for c in cold]) * 1e3
+        ferr = np.array([abs(c[1].force[0] - c[2].force[0]) / c[2].force[0] for c in cold])
+        print(f"data-driven nonlinear static solve, RBF polynomial {polynomial!r}, cold (linear start, whole load) on the "
+              f"{len(cold)} example frames: median {np.median(ms):.0f} ms, max {ms.max():.0f} ms incl. the linear start; "
+              f"Newton iterations {[c[1].iterations for c in cold]}, converged {sum(c[1].extra['converged'] for c in cold)}"
+              f"/{len(cold)}; |force - measured| / measured at the examples' own loads: median {np.median(ferr):.1%}, "
+              f"max {ferr.max():.1%}")
+        seq = poke_sequence(body, exps, model, E0, nu0)
+        print(f"  interactive: a poke pushed 0.25 -> 6 mm in 0.25 mm steps at each of the 3 sites, each frame warm-"
+              f"started from the last: median {np.median(seq[:, 0]):.0f} ms per frame, 90th percentile "
+              f"{np.percentile(seq[:, 0], 90):.0f} ms, max {seq[:, 0].max():.0f} ms (Newton iterations median "
+              f"{np.median(seq[:, 2]):.0f}, max {seq[:, 2].max():.0f}); {int((seq[:, 1] == 0).sum())} of "
+              f"{len(seq)} frames not converged")
     print(f"peak memory so far: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+
+
+def poke_sequence(body, exps, model, E0, nu0, step=0.25e-3, depth=6e-3):
+    """(frames, 3) [ms, converged, Newton iterations] of each frame of a slow poke at every experiment's site, each
+    solve warm-started from the previous frame's (the interactive use of the model); the time
+    includes the linear solve that gives the frame's contact set."""
+    rows = []
+    for e in exps:
+        fr0 = e.frames[0]
+        d0 = fr0.discs[0]
+        surface = d0.tip - d0.axis * fr0.depth
+        u = None
+        for dep in np.arange(step, depth + 1e-9, step):
+            disc = bc.Disc(surface + d0.axis * dep, d0.axis, d0.radius)
+            fr = scene.Frame(0, [disc], [disc.candidates(body.X, body.normals, body.boundary)], np.zeros(1),
+                             fr0.obs, fr0.mask, dep)
+            t = time.perf_counter()
+            lsol = linear.forward(body, e, fr, E0, nu0)
+            sol = nl.solve_data_driven(body, e, fr, model, lsol.active, u0=lsol.u if u is None else u)
+            rows.append(((time.perf_counter() - t) * 1e3, sol.extra["converged"], sol.iterations))
+            u = sol.u
+    return np.array(rows, float)
 
 
 def bench_tets(bundle_path, targets, epsilon_rel):

@@ -161,12 +161,13 @@ def test_disc_contact_pillow_like():
     assert np.isclose(forces[2], 2 * forces[0], rtol=1e-6)
 
 
-def test_rbf_exact_at_samples_and_clipped():
+@pytest.mark.parametrize("polynomial", rbf.POLYNOMIALS)
+def test_rbf_exact_at_samples_and_clipped(polynomial):
     rng = np.random.default_rng(6)
     n_el, M = 7, 9
     eps = rng.normal(0, 0.05, (M, n_el, 6))
     vals = rng.normal(0, 1, (M, n_el, 2))
-    model = rbf.fit_rbf(eps, vals, merge_radius=0.0)
+    model = rbf.fit_rbf(eps, vals, merge_radius=0.0, polynomial=polynomial)
     assert np.allclose(rbf.evaluate(model, eps[3]), vals[3], atol=1e-9)
     for i in range(M):
         assert np.allclose(rbf.evaluate(model, eps[i]), vals[i], atol=1e-9)
@@ -175,19 +176,42 @@ def test_rbf_exact_at_samples_and_clipped():
     # samples closer than the merge radius are averaged, the rest stay exact
     eps2 = np.concatenate([eps, eps[:1] + 1e-6])
     vals2 = np.concatenate([vals, vals[:1] + 0.2])
-    m2 = rbf.fit_rbf(eps2, vals2, merge_radius=1e-4)
+    m2 = rbf.fit_rbf(eps2, vals2, merge_radius=1e-4, polynomial=polynomial)
     assert np.allclose(rbf.evaluate(m2, eps[0]), vals[0] + 0.1, atol=1e-3)
     assert np.allclose(rbf.evaluate(m2, eps[5]), vals[5], atol=1e-9)
+    # one sample only: the constant
+    one = rbf.fit_rbf(eps[:1], vals[:1], merge_radius=0.0, polynomial=polynomial)
+    assert np.allclose(rbf.evaluate(one, eps[4]), vals[0], atol=1e-12)
 
 
-def test_data_driven_tangent_matches_finite_differences(box):
+def test_rbf_constant_term_interpolates_between_two_samples_without_the_V():
+    """With the constant (phi = r's standard form) two samples are joined linearly and held flat
+    beyond them; the notes' bare M x M system instead rises (slope (p1 + p2)/d) below the smaller
+    strain, up to the clip: the secant stress E(eps) eps of such a law folds there."""
+    e1, e2, p1, p2 = 0.01, 0.03, 1.0, 1.2
+    eps = np.zeros((2, 1, 6))
+    eps[:, 0, 0] = [e1, e2]
+    vals = np.array([[[p1, 0.0]], [[p2, 0.0]]])
+    line = np.zeros((5, 6))
+    line[:, 0] = [0.0, 0.005, 0.02, 0.04, 0.06]
+    at = lambda m: np.array([rbf.evaluate(m, x[None])[0, 0] for x in line])      # noqa: E731
+    const = at(rbf.fit_rbf(eps, vals, merge_radius=0.0, polynomial="constant"))
+    assert np.allclose(const, [p1, p1, 0.5 * (p1 + p2), p2, p2], atol=1e-12)
+    bare = at(rbf.fit_rbf(eps, vals, merge_radius=0.0, polynomial="none"))
+    assert bare[1] > p1 + 0.05 and bare[0] == pytest.approx(p2)          # the V, clipped at the range
+    with pytest.raises(ValueError, match="polynomial"):
+        rbf.fit_rbf(eps, vals, polynomial="linear")
+
+
+@pytest.mark.parametrize("polynomial", rbf.POLYNOMIALS)
+def test_data_driven_tangent_matches_finite_differences(box, polynomial):
     """The Newton tangent of K(p(eps(u))) u includes the RBF's strain derivatives exactly."""
     from ddsim.tissue import nonlinear as nl
     rng = np.random.default_rng(7)
     n = box.n_elements
     eps = rng.normal(0, 0.02, (5, n, 6))
     vals = np.stack([rng.normal(np.log(3e4), 0.3, (5, n)), rng.normal(0.5, 0.3, (5, n))], axis=-1)
-    model = rbf.fit_rbf(eps, vals, merge_radius=0.0)
+    model = rbf.fit_rbf(eps, vals, merge_radius=0.0, polynomial=polynomial)
     model.lo[:], model.hi[:] = -np.inf, np.inf          # no clip: the map is smooth away from the samples
     u = rng.normal(0, 3e-4, 3 * box.n_vertices)
     st = nl.DataDrivenState(box, model, u)
@@ -202,7 +226,7 @@ def test_data_driven_tangent_matches_finite_differences(box):
     d = rng.normal(size=(n, 6))
     fdp = (rbf.evaluate(model, eps[0] + 0.01 + h * d) - rbf.evaluate(model, eps[0] + 0.01 - h * d)) / (2 * h)
     assert np.allclose(np.einsum("nkj,nj->nk", g, d), fdp, rtol=1e-5, atol=1e-6)
-    clipped = rbf.fit_rbf(eps, vals, merge_radius=0.0)
+    clipped = rbf.fit_rbf(eps, vals, merge_radius=0.0, polynomial=polynomial)
     _, g2 = rbf.evaluate_gradient(clipped, eps[0] * 40)
     p2 = rbf.evaluate(clipped, eps[0] * 40)
     at_bound = (p2 == clipped.lo) | (p2 == clipped.hi)

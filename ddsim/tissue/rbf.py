@@ -1,8 +1,13 @@
 """Strain-space interpolation of per-element material parameters (Bickel et al. 2009, notes ch. 4).
 
-Per element, p(eps) = sum_i w_i phi(||eps - eps_i||) with the biharmonic kernel phi(r) = r
-[Carr et al. 01], w from the M x M system Phi w = p(eps_i) over the element's samples (no
-polynomial term: the notes use none, and the distance matrix of distinct points is nonsingular).
+Per element, p(eps) = sum_i w_i phi(||eps - eps_i||) + c with the biharmonic kernel phi(r) = r
+[Carr et al. 01]. phi(r) = r is conditionally positive definite of order 1, so its standard form
+carries a constant c with sum_i w_i = 0: the (M + 1) x (M + 1) system [[Phi, 1], [1^T, 0]]
+(`polynomial="constant"`, the default). The notes' slide solves the bare M x M system Phi w = p(eps_i)
+(`polynomial="none"`; the distance matrix of distinct points is nonsingular too), but without the
+constant the interpolant is a V outside the samples: in 1-D with two samples its slope beyond them
+is -(p_1 + p_2)/d instead of 0, so the modulus rises steeply as the strain falls below the smallest
+sample, the secant stress E(eps) eps folds there, and the nonlinear solve cycles (docs/tissue.md).
 Two practical guards, both documented in docs/tissue.md: samples of one element closer than
 `merge_radius` in strain are averaged into one (examples that barely strain an element all sit
 near eps = 0, and near-duplicate centres make Phi singular), and evaluations are clipped to the
@@ -22,6 +27,7 @@ class RBFModel:
     valid: np.ndarray       # (n, M) bool
     lo: np.ndarray          # (n, k) clip range
     hi: np.ndarray          # (n, k)
+    const: np.ndarray | None = None     # (n, k) the constant term (None: polynomial "none")
 
     @property
     def n_samples(self):
@@ -46,10 +52,16 @@ def _merge(eps, vals, radius):
     return ce, cv
 
 
-def fit_rbf(eps, values, merge_radius=1e-3):
-    """Solve the M x M system Phi w = p(eps_i) of every element (notes ch. 4).
+POLYNOMIALS = ("constant", "none")
+
+
+def fit_rbf(eps, values, merge_radius=1e-3, polynomial="constant"):
+    """Solve Phi w = p(eps_i) of every element (notes ch. 4), with the constant term of phi(r) = r
+    ([[Phi, 1], [1^T, 0]] [w; c] = [p; 0]) unless `polynomial` is "none" (the bare M x M system).
 
     eps: (M, n, 6) strain of each element in each example; values: (M, n, k) fitted parameters."""
+    if polynomial not in POLYNOMIALS:
+        raise ValueError(f"rbf polynomial {polynomial!r}: expected one of {', '.join(POLYNOMIALS)}")
     eps = np.asarray(eps, float)
     values = np.asarray(values, float)
     M, n, _ = eps.shape
@@ -64,19 +76,27 @@ def fit_rbf(eps, values, merge_radius=1e-3):
     R = np.linalg.norm(C[:, :, None] - C[:, None], axis=-1)          # phi(r) = r
     both = valid[:, :, None] & valid[:, None, :]
     Phi = np.where(both, R, 0.0) + np.where(~valid, 1.0, 0.0)[:, :, None] * np.eye(M)[None]
-    # one sample: phi(0) = 0 makes the 1 x 1 system singular; the clip range [p, p] gives the constant
-    Phi[valid.sum(1) == 1, 0, 0] = 1.0
-    W = np.linalg.solve(Phi, np.where(valid[..., None], P, 0.0))
+    rhs = np.where(valid[..., None], P, 0.0)
     lo = np.min(np.where(valid[..., None], P, np.inf), axis=1)
     hi = np.max(np.where(valid[..., None], P, -np.inf), axis=1)
-    return RBFModel(C, W, valid, lo, hi)
+    if polynomial == "none":
+        # one sample: phi(0) = 0 makes the 1 x 1 system singular; the clip range [p, p] gives the constant
+        Phi[valid.sum(1) == 1, 0, 0] = 1.0
+        return RBFModel(C, np.linalg.solve(Phi, rhs), valid, lo, hi)
+    A = np.zeros((n, M + 1, M + 1))
+    A[:, :M, :M] = Phi
+    A[:, :M, M] = A[:, M, :M] = valid            # padding rows keep w = 0 out of the constraint
+    sol = np.linalg.solve(A, np.concatenate([rhs, np.zeros((n, 1, k))], axis=1))
+    return RBFModel(C, sol[:, :M], valid, lo, hi, sol[:, M])
 
 
 def evaluate(model: RBFModel, eps):
-    """p(eps) = sum_i w_i phi(||eps - eps_i||) per element (notes ch. 4), clipped to the samples' range; eps (n, 6)."""
+    """p(eps) = sum_i w_i phi(||eps - eps_i||) + c per element (notes ch. 4), clipped to the samples' range; eps (n, 6)."""
     r = np.linalg.norm(np.asarray(eps)[:, None, :] - model.centres, axis=-1)   # (n, M)
     r = np.where(model.valid, r, 0.0)
     p = np.einsum("nm,nmk->nk", r, model.weights)
+    if model.const is not None:
+        p = p + model.const
     return np.clip(p, model.lo, model.hi)
 
 
@@ -88,6 +108,8 @@ def evaluate_gradient(model: RBFModel, eps):
     live = model.valid & (r > 1e-14)
     r = np.where(model.valid, r, 0.0)
     p = np.einsum("nm,nmk->nk", r, model.weights)
+    if model.const is not None:
+        p = p + model.const
     unit = np.where(live[..., None], d / np.where(live, r, 1.0)[..., None], 0.0)
     g = np.einsum("nmj,nmk->nkj", unit, model.weights)
     inside = (p > model.lo) & (p < model.hi)

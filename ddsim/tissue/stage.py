@@ -27,6 +27,7 @@ DEFAULTS = {
     "cv_examples": 2,                # examples (the deepest ones) the cross-validation runs on
     "ridge": 1e-3,
     "merge_radius": 2e-3,            # strain distance under which two RBF samples of an element merge
+    "rbf_polynomial": "constant",    # the RBF's polynomial term: "constant" (phi = r's standard form) or "none" (the notes' M x M)
     "load_steps": 4,                 # Neo-Hookean load increments
     "dd_load_steps": 1,              # data-driven load increments (Newton from the small-strain linear state)
     "dd_tol": 1e-3,                  # data-driven Newton: last step / largest displacement
@@ -52,6 +53,8 @@ def settings(cfg):
     if unknown:     # the config schema stops these too; this is for --fit-config given by hand
         raise ValueError(f"fit.tissue.{unknown[0]}: unknown key (one of {', '.join(DEFAULTS)})")
     s = {**DEFAULTS, **given}
+    if s["rbf_polynomial"] not in rbf.POLYNOMIALS:
+        raise ValueError(f"fit.tissue.rbf_polynomial: {s['rbf_polynomial']!r} is not one of {', '.join(rbf.POLYNOMIALS)}")
     s["posterior"] = {**DEFAULTS["posterior"], **(cfg.get("posterior") or {}), **((cfg.get("tissue") or {}).get("posterior") or {})}
     s["seed"] = int(cfg.get("seed", 0))
     return s
@@ -161,7 +164,8 @@ class Simulator:
                 field = read_fit_field(path, fit)
             strains = field["strain"]
             qs = [np.concatenate([a, b]) for a, b in zip(field["log_E"], field["logit_2nu"])]
-            self.model = models.build_rbf(strains, qs, n, fld["merge_radius"])
+            # a field without `polynomial` predates the constant term: it was the bare M x M system
+            self.model = models.build_rbf(strains, qs, n, fld["merge_radius"], fld.get("polynomial", "none"))
             q0 = rbf.evaluate(self.model, np.zeros((n, 6)))
             self.E, self.nu = lin.params(q0.T.ravel(), n)
         else:
@@ -363,7 +367,8 @@ def _fit_data_driven(body, exps, q_h, s, result, seed, pc, t0, post_exps=None, s
                              "seconds_per_example": per_example,
                              "iterations": [r.iterations for r in fits], "costs": [r.cost for r in fits]})
     # the per-element samples go to the posterior npz (field.arrays): inline they made a 14 MB json
-    result["field"] = {"elements": n, "merge_radius": float(s["merge_radius"]), "gamma": gamma, "gamma_nu": gnu,
+    result["field"] = {"elements": n, "merge_radius": float(s["merge_radius"]), "polynomial": s["rbf_polynomial"],
+                       "gamma": gamma, "gamma_nu": gnu,
                        "examples": [{"experiment": e.name, "frame": int(frs[0].index)} for e, frs in examples]}
     field_arrays = {"field_log_E": np.array([r.q[:n] for r in fits]), "field_logit_2nu": np.array([r.q[n:] for r in fits]),
                     "field_strain": np.asarray(strains, np.float64)}
