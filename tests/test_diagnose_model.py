@@ -230,3 +230,20 @@ def test_untying_after_a_knot_keeps_curves_and_values_consistent(stretch_data):
     aniso = extend("anisotropy", stiff, stretch_data, ev)
     assert aniso.curves["stretch_weft"].n == len(aniso.values["stretch_weft"]) == 3      # 0, level/2, level
     assert evaluate(stretch_data, aniso, stretch_data.masks(), jacobian=True) is not None
+
+
+def test_a_round_whose_model_does_not_simulate_stops_with_its_reason(stretch_data, monkeypatch):
+    """A current model that fails a cold-start static solve (seen on 10-division bend fits) ends the
+    screening with the reason in the round, instead of a crash in the candidates' strain levels."""
+    import ddsim.diagnose as D
+    monkeypatch.setattr(D, "evaluate", lambda *a, **k: None)
+    opts = D.settings({"divisions": 4})
+    ctx = (stretch_data, opts, None, None, np.random.default_rng(0), 1)
+    rows, results, stopped = D.run_round(ctx, baseline_spec("stvk"), None, set())
+    assert rows == [] and results == [] and "does not simulate" in stopped
+    from ddsim.diagnose.report import markdown
+    doc = {"specimen": "s", "baseline": {"model": "stvk", "options": {}, "covers": []}, "experiments": ["stretch_warp"],
+           "folds": 3, "heldout_error_mm": {"baseline": 1.0, "final": 1.0}, "findings": [],
+           "rounds": [{"round": 1, "candidates": rows, "alpha": 0.01, "stopped": stopped}],
+           "robust": {"threshold_sigma": 3.0, "n_downweighted": 0}}
+    assert "Not screened: the current model does not simulate" in markdown(doc, [])

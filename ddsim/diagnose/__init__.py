@@ -414,10 +414,16 @@ def bic(cost, n_obs, k):
 
 def run_round(ctx, spec, current_cv, done):
     """One round: screen every cause not in the model, fit the significant ones (best first, at most
-    max_candidates) and compare them held out. Returns the screening rows and per tested cause
-    (gain if kept else -inf, cause, fitted spec, its held-out result, row)."""
+    max_candidates) and compare them held out. Returns the screening rows, per tested cause
+    (gain if kept else -inf, cause, fitted spec, its held-out result, row), and why the round
+    screened nothing (None when it ran)."""
     data, opts, weights, fold_of, rng, n_obs = ctx
     ev_cur = evaluate(data, spec, data.masks(), weights)
+    if ev_cur is None:
+        why = ("the current model does not simulate every fitting frame from a cold start (a static solve "
+               "failed to converge), so it cannot be screened; nothing further is named")
+        log(f"screen: stopped: {why}")
+        return [], [], why
     rows, exts = screen(data, spec, ev_cur, weights, opts, done)
     alpha = float(opts["alpha"])
     tested = [r for r in rows if r["p_value"] < alpha][: int(opts["max_candidates"])]
@@ -427,7 +433,7 @@ def run_round(ctx, spec, current_cv, done):
         res = test_candidate(ctx, spec, ev_cur, current_cv, exts[r["cause"]], r)
         if res is not None:
             results.append(res)
-    return rows, results
+    return rows, results, None
 
 
 def test_candidate(ctx, spec, ev_cur, current_cv, ext, r):
@@ -475,7 +481,7 @@ def look_ahead(ctx, spec, current_cv, done, good, results):
     alone = {x[1]: x for x in results}
     best, note, extra = None, [], None
     for a in good[:2]:
-        rows_a, res_a = run_round(ctx, a[2], a[3], done | {a[1]})
+        rows_a, res_a, _ = run_round(ctx, a[2], a[3], done | {a[1]})
         kept_a = sorted((x for x in res_a if np.isfinite(x[0])), key=lambda x: -x[0])
         if not kept_a:
             note.append({"first": a[1], "second": None})
@@ -484,6 +490,8 @@ def look_ahead(ctx, spec, current_cv, done, good, results):
         c_alone = alone.get(c[1])
         if c_alone is None:                       # C was not fitted on its own this round: fit it now
             ev_cur = evaluate(data, spec, data.masks(), weights)
+            if ev_cur is None:
+                continue
             ext = cand.extend(c[1], spec, data, ev_cur) if c[1] != "heterogeneity" else \
                 spec.copy(patch={**c[2].patch, "amp": 0.0})
             row = {"cause": c[1], "statistic": float("nan"), "dof": 0, "p_value": float("nan")}
@@ -552,8 +560,10 @@ def diagnose(bundles, cfg=None, progress=True):
     first_cv = current_cv
     ctx = (data, opts, weights, fold_of, rng, n_obs)
     while len(findings) < int(opts["max_findings"]):
-        rows, results = run_round(ctx, spec, current_cv, done)
+        rows, results, stopped = run_round(ctx, spec, current_cv, done)
         rounds.append({"round": len(rounds) + 1, "candidates": rows, "alpha": float(opts["alpha"])})
+        if stopped:
+            rounds[-1]["stopped"] = stopped
         good = sorted((x for x in results if np.isfinite(x[0])), key=lambda x: -x[0])
         if not good:
             break

@@ -141,7 +141,9 @@ def markdown(doc, plots):
              f"Held-out position error (cross-validated over {doc['folds']} blocks of frames): baseline "
              f"{doc['heldout_error_mm']['baseline']:.3f} mm, final {doc['heldout_error_mm']['final']:.3f} mm.", ""]
     if not doc["findings"]:
-        lines += ["**Result: none.** No candidate cause gives a significant held-out gain.", ""]
+        stop = next((rd["stopped"] for rd in doc["rounds"] if rd.get("stopped")), None)
+        lines += ["**Result: none.** " + (f"Not screened: {stop}." if stop else
+                                          "No candidate cause gives a significant held-out gain."), ""]
     else:
         lines += ["| # | cause | statistic (dof) | p | held-out before (mm) | after (mm) | gain (90% CI) | z | fit s | where |",
                   "|---|---|---|---|---|---|---|---|---|---|"]
@@ -164,6 +166,8 @@ def markdown(doc, plots):
     lines += ["## Candidates per round", ""]
     for rd in doc["rounds"]:
         lines.append(f"Round {rd['round']} (screen at p < {rd['alpha']:g}):")
+        if rd.get("stopped"):
+            lines.append(f"- screening stopped: {rd['stopped']}")
         for r in rd["candidates"]:
             extra = ""
             if r.get("tested"):
