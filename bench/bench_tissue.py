@@ -142,9 +142,10 @@ COVERAGE_POKES = [("poke_01", [0.018, -0.015], 0.03), ("poke_02", [-0.02, 0.02],
 
 
 def coverage_dataset(seed, folder, world_elements=1500, tet_elements=1500, depths=(0.002, 0.004), epsilon_rel=1e-3,
-                     posterior=(16, 400, 150), frames=2, truth="foam_pillow", refine=True, per_frame=True):
+                     posterior=(16, 400, 150), frames=2, truth="foam_pillow", refine=True, per_frame=True, stiffening=False):
     """One seeded dataset through capture -> tetrahedralize -> homogeneous fit -> region posterior:
-    {quantity: (ci90, median, fit, truth)} and timings."""
+    {quantity: (ci90, median, fit, truth)} and timings; stiffening: the region model's depth
+    stiffening term (regions.region_posterior)."""
     from ddsim.io import read_bundle
     from ddsim.tetrahedralize import tetrahedralize
     from ddsim.tissue import regions, stage
@@ -177,7 +178,7 @@ def coverage_dataset(seed, folder, world_elements=1500, tet_elements=1500, depth
         refined = (body_r, [(e, f) for e in stage.build(bundles, body_r, s, frames="shallow") for f in e.frames],
                    np.tile(frac, (1, 8)))
     rf, chain, _, acc, qs, _ = regions.region_posterior(body, fr, frac, ["lump"], q_h, seed, *posterior, refined=refined,
-                                                        per_frame=per_frame)
+                                                        per_frame=per_frame, stiffening=stiffening)
     c, r = regs["lump"]
     E_at = lambda P: truth_field(world, P)["youngs_modulus_Pa"]          # noqa: E731
     t_in = regions.truth_average(body.X, body.mesh.tets, c, r, E_at)
@@ -199,7 +200,7 @@ def bench_coverage(n, **kw):
         for k, (ci, med, fit_v, tv) in out.items():
             ok = bool(ci[0] <= tv <= ci[1])
             hits[k] = hits.get(k, 0) + ok
-            row.append(f"{k} [{ci[0]:.4g}, {ci[1]:.4g}] truth {tv:.4g} {'in' if ok else 'OUT'}")
+            row.append(f"{k} [{ci[0]:.4g}, {ci[1]:.4g}] truth {tv:.4g} (median/truth {med / tv:.3f}) {'in' if ok else 'OUT'}")
         print(f"seed {seed} ({info['elements']} tets, noise scales markers {info['noise_scale'][0]:.2f} force "
               f"{info['noise_scale'][1]:.2f}, {info['total_s']:.0f} s): " + "; ".join(row), flush=True)
     print(f"coverage over {n} seeded datasets (90 % intervals): "
@@ -216,9 +217,12 @@ if __name__ == "__main__":
     ap.add_argument("--world-elements", type=int, default=1500)
     ap.add_argument("--tet-elements", type=int, default=1500)
     ap.add_argument("--no-refine", action="store_true", help="coverage: no discretization error term")
+    ap.add_argument("--depth-stiffening", action="store_true",
+                    help="coverage: the region model's secant-stiffening-with-depth term (E_rest = zero-depth limit)")
     a = ap.parse_args()
     if a.coverage:
-        bench_coverage(a.coverage, world_elements=a.world_elements, tet_elements=a.tet_elements, refine=not a.no_refine)
+        bench_coverage(a.coverage, world_elements=a.world_elements, tet_elements=a.tet_elements, refine=not a.no_refine,
+                       stiffening=a.depth_stiffening)
         raise SystemExit(0)
     bench((10, 10, 3))            # 1,800 elements
     if a.large:

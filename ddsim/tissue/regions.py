@@ -94,13 +94,14 @@ def modulus(theta, frac):
 
 @dataclass
 class RegionFit:
-    theta: np.ndarray           # (log E_rest, log ratio_r..., logit 2nu, tau_f...) at the fit
+    theta: np.ndarray           # (log E_rest, log ratio_r..., logit 2nu, [kappa,] tau_f...) at the fit
     r0: np.ndarray              # weighted residual at the fit (markers then forces per frame)
     J: np.ndarray               # d r / d theta at the fit
     force_rows: np.ndarray      # (N,) bool: a row of r is a force residual
     iterations: int
     delta: np.ndarray | None = None     # refined-mesh residual minus r0 at theta (discretization error)
     tau_sigma: np.ndarray | None = None  # (F,) prior sd of the per-frame disc depth offsets tau (m)
+    stiffening: bool = False    # theta has kappa (secant stiffening with depth) after logit 2nu
 
 
 def shifted(fr, tau):
@@ -110,19 +111,30 @@ def shifted(fr, tau):
     return replace(fr, discs=[replace(d, tip=d.tip + tau * d.axis) for d in fr.discs])
 
 
-def evaluate(body, frames, frac, theta, active=None, jacobian=True):
+def relative_depth(fr):
+    """The frame's rest penetration over the disc radius (delta / a), the covariate of the depth
+    stiffening term."""
+    return float(fr.depth) / float(fr.discs[0].radius)
+
+
+def evaluate(body, frames, frac, theta, active=None, jacobian=True, stiffening=False):
     """(r, J, force_rows, active) over frames [(experiment, frame)] with the region model at theta =
-    (log E_rest, log ratio_r..., logit 2nu, tau_f...): tau_f moves frame f's disc along its axis
-    (the contact set found by the linear solve's active-set loop unless `active` is given). The
+    (log E_rest, log ratio_r..., logit 2nu, [kappa,] tau_f...): tau_f moves frame f's disc along its
+    axis (the contact set found by the linear solve's active-set loop unless `active` is given). The
     response is linear in the disc's prescribed displacement at a fixed contact set, so d r / d tau_f
-    is one more solve, exactly."""
+    is one more solve, exactly. With `stiffening`, frame f's moduli are the small-strain ones times
+    exp(kappa delta_f / a) (secant stiffening with depth; E_rest is the zero-depth limit)."""
     n = body.mesh.n_elements
     k = len(frac)
-    E, dE = modulus(theta, frac)
+    p = k + 2 + bool(stiffening)
+    E0, dE0 = modulus(theta, frac)
     nu = np.full(n, 0.5 / (1 + np.exp(-theta[k + 1])))
-    tau = theta[k + 2:] if len(theta) > k + 2 else np.zeros(len(frames))
+    tau = theta[p:] if len(theta) > p else np.zeros(len(frames))
     rs, Js, fr_rows, acts = [], [], [], []
     for i, (e, fr0) in enumerate(frames):
+        dr = relative_depth(fr0) if stiffening else 0.0
+        g = np.exp(theta[k + 2] * dr) if stiffening else 1.0
+        E, dE = E0 * g, dE0 * g
         fr = shifted(fr0, float(tau[i]))
         sol = lin.forward(body, e, fr, E, nu, active=None if active is None else active[i])
         acts.append(sol.active)
@@ -138,26 +150,29 @@ def evaluate(body, frames, frac, theta, active=None, jacobian=True):
             rh = lin.residual(e, fr, lin.forward(body, e, shifted(fr, h), E, nu, active=sol.active))
             Jt = np.zeros((len(r), len(frames)))
             Jt[:, i] = (rh - r) / h
-            Js.append(np.column_stack([JE @ dE, Jq[:, n:].sum(1), Jt]))
+            JdE = JE @ dE
+            Jk = [JdE[:, :1] * dr] if stiffening else []        # d r / d kappa = d r / d log E_rest x delta/a
+            Js.append(np.column_stack([JdE, Jq[:, n:].sum(1)] + Jk + [Jt]))
     J = np.vstack(Js) if jacobian else None
     return np.concatenate(rs), J, np.concatenate(fr_rows), acts
 
 
-def fit(body, frames, frac, theta0, max_iter=20, tol=1e-6, lo=None, hi=None, tau_sigma=None):
-    """Gauss-Newton with Levenberg damping on the k + 2 parameters and the per-frame depth offsets
-    (their Gaussian prior N(0, tau_sigma^2) as extra residual rows; the contact set re-found at each
-    accepted step)."""
+def fit(body, frames, frac, theta0, max_iter=20, tol=1e-6, lo=None, hi=None, tau_sigma=None, stiffening=False):
+    """Gauss-Newton with Levenberg damping on the k + 2 (+ kappa) parameters and the per-frame depth
+    offsets (their Gaussian prior N(0, tau_sigma^2) as extra residual rows; the contact set re-found
+    at each accepted step)."""
     k = len(frac)
     F = len(frames)
+    p = k + 2 + bool(stiffening)
     ts = np.full(F, 1e-12) if tau_sigma is None else np.maximum(np.asarray(tau_sigma, float), 1e-12)
-    lo, hi = bounds(k, ts) if lo is None else (lo, hi)
-    th = np.clip(np.concatenate([np.asarray(theta0, float)[:k + 2], np.zeros(F)]), lo, hi)
+    lo, hi = bounds(k, ts, stiffening) if lo is None else (lo, hi)
+    th = np.clip(np.concatenate([np.asarray(theta0, float)[:p], np.zeros(F)]), lo, hi)
 
     def full(th):
-        r, J, rows, act = evaluate(body, frames, frac, th)
+        r, J, rows, act = evaluate(body, frames, frac, th, stiffening=stiffening)
         P = np.zeros((F, len(th)))
-        P[:, k + 2:] = np.diag(1 / ts)
-        return r, J, rows, act, np.concatenate([r, th[k + 2:] / ts]), np.vstack([J, P])
+        P[:, p:] = np.diag(1 / ts)
+        return r, J, rows, act, np.concatenate([r, th[p:] / ts]), np.vstack([J, P])
 
     r, J, frows, act, ra, Ja = full(th)
     cost = float(ra @ ra)
@@ -168,7 +183,7 @@ def fit(body, frames, frac, theta0, max_iter=20, tol=1e-6, lo=None, hi=None, tau
         step = None
         for _ in range(10):
             d = -np.linalg.solve(A + mu * np.diag(np.diag(A) + 1e-12), g)
-            d[:k + 2] = np.clip(d[:k + 2], -1.0, 1.0)
+            d[:p] = np.clip(d[:p], -1.0, 1.0)
             tn = np.clip(th + d, lo, hi)
             out = full(tn)
             if out[4] @ out[4] < cost:
@@ -181,16 +196,20 @@ def fit(body, frames, frac, theta0, max_iter=20, tol=1e-6, lo=None, hi=None, tau
         rel = (cost - float(step[5] @ step[5])) / max(cost, 1e-300)
         th, r, J, frows, act, ra, Ja = step
         cost = float(ra @ ra)
-        if rel < tol or np.abs(d[:k + 2]).max() < 1e-5:
+        if rel < tol or np.abs(d[:p]).max() < 1e-5:
             break
-    return RegionFit(th, r, J, frows, it, tau_sigma=ts)
+    return RegionFit(th, r, J, frows, it, tau_sigma=ts, stiffening=bool(stiffening))
 
 
-def bounds(k, tau_sigma):
-    """Box of (log E_rest, log ratio_r, logit 2nu, tau_f): E in (1 Pa, 1 GPa), ratios within 1e3,
-    the fitter's nu range, offsets within 10 prior sd."""
-    lo = np.concatenate([[np.log(1.0)], np.full(k, -np.log(1e3)), [lin.Q_NU_BOUNDS[0]], -10 * tau_sigma])
-    hi = np.concatenate([[np.log(1e9)], np.full(k, np.log(1e3)), [lin.Q_NU_BOUNDS[1]], 10 * tau_sigma])
+KAPPA_BOUND = 5.0       # |kappa|: the secant modulus changes at most by exp(5 delta / a) with depth
+
+
+def bounds(k, tau_sigma, stiffening=False):
+    """Box of (log E_rest, log ratio_r, logit 2nu, [kappa,] tau_f): E in (1 Pa, 1 GPa), ratios within
+    1e3, the fitter's nu range, |kappa| <= KAPPA_BOUND, offsets within 10 prior sd."""
+    kl, kh = ([-KAPPA_BOUND], [KAPPA_BOUND]) if stiffening else ([], [])
+    lo = np.concatenate([[np.log(1.0)], np.full(k, -np.log(1e3)), [lin.Q_NU_BOUNDS[0]], kl, -10 * tau_sigma])
+    hi = np.concatenate([[np.log(1e9)], np.full(k, np.log(1e3)), [lin.Q_NU_BOUNDS[1]], kh, 10 * tau_sigma])
     return lo, hi
 
 
@@ -276,33 +295,37 @@ def discretization_error(rf: RegionFit, refined):
     """delta = r_refined(theta^) - r(theta^): the same frames on the fitter's mesh split once
     (fem.subdivide; refined = (body, frames, frac) on it)."""
     body_r, frames_r, frac_r = refined
-    r, _, rows, _ = evaluate(body_r, frames_r, frac_r, rf.theta, jacobian=False)
+    r, _, rows, _ = evaluate(body_r, frames_r, frac_r, rf.theta, jacobian=False, stiffening=rf.stiffening)
     if len(r) != len(rf.r0) or np.any(rows != rf.force_rows):
         raise ValueError("region model: the refined mesh's frames do not match the fitter's")
     return r - rf.r0
 
 
 def region_posterior(body, frames, frac, names, theta_h, seed, walkers, steps, burn, max_iter=20, refined=None,
-                     depth_sigma_factor=1.0, per_frame=True):
+                     depth_sigma_factor=1.0, per_frame=True, stiffening=False):
     """The specimen-level fit and its emcee samples: (RegionFit, chain, log_prob, acceptance,
     quantities, parameter names). frac (k, n): `fractions` of the regions `names`; theta_h =
     (log E, logit 2nu) of the homogeneous linear fit (the start); refined: (body, frames, frac) on
     the once-split mesh, for the discretization error term (None: no such term); the disc's depth in
     each frame is uncertain by depth_sigma_factor x the bundle's position noise (the rig locates the
-    probe by shaft markers of that noise; 0: the measured depth is taken as exact)."""
+    probe by shaft markers of that noise; 0: the measured depth is taken as exact); stiffening: a
+    free kappa (flat in +-KAPPA_BOUND) with frame moduli x exp(kappa delta_f / a), so E_rest and the
+    region moduli are the zero-depth (small-strain) limit and not the shallow frames' secant value."""
     k = len(names)
+    s = int(bool(stiffening))
     tau_sigma = np.array([depth_sigma_factor * e.sigma_x for e, _ in frames]) if depth_sigma_factor > 0 else None
-    th0 = np.concatenate([[theta_h[0]], np.zeros(k), [theta_h[1]]])
-    rf = fit(body, frames, frac, th0, max_iter=max_iter, tau_sigma=tau_sigma)
+    th0 = np.concatenate([[theta_h[0]], np.zeros(k), [theta_h[1]], np.zeros(s)])
+    rf = fit(body, frames, frac, th0, max_iter=max_iter, tau_sigma=tau_sigma, stiffening=bool(s))
     if tau_sigma is None:       # offsets pinned at 0: drop their columns
-        rf.theta, rf.J, rf.tau_sigma = rf.theta[:k + 2], rf.J[:, :k + 2], None
+        rf.theta, rf.J, rf.tau_sigma = rf.theta[:k + 2 + s], rf.J[:, :k + 2 + s], None
     if refined is not None:
         rf.delta = discretization_error(rf, refined)
-    lo, hi = bounds(k, rf.tau_sigma if rf.tau_sigma is not None else np.zeros(0))
+    lo, hi = bounds(k, rf.tau_sigma if rf.tau_sigma is not None else np.zeros(0), bool(s))
     post = LinearizedPosterior(rf, lo, hi, per_frame)
     chain, lp, acc = sample(post, seed, walkers, steps, burn)
     pnames = (["log_E_rest"] + [f"log_ratio_{nm}" for nm in names] + ["logit_2nu"]
-              + [f"depth_offset_m_{i}" for i in range(len(rf.theta) - k - 2)]
+              + (["depth_stiffening_kappa"] if s else [])
+              + [f"depth_offset_m_{i}" for i in range(len(rf.theta) - k - 2 - s)]
               + (["discretization_error_factor"] if post.use_c else [])
               + ["log_noise_scale_markers", "log_noise_scale_force"])
     return rf, chain, lp, acc, quantities(chain, list(names)), pnames
