@@ -77,7 +77,8 @@ def bench(div, fit=True):
     for _ in range(reps):
         linear.forward(body, e, e.frames[-1], E0, nu0, active=act)
     print(f"one linear static solve: {(time.perf_counter() - t) / reps * 1e3:.1f} ms")
-    for polynomial in ("constant", "none"):
+    from ddsim.tissue.stage import DEFAULTS
+    for polynomial in ("none", "constant"):
         model = models.build_rbf(strains, [r.q for r in fits], n, 2e-3, polynomial)
         cold = []
         for e in exps:              # every example frame, cold from the linear state (Newton, whole load)
@@ -88,7 +89,8 @@ def bench(div, fit=True):
                 cold.append((time.perf_counter() - t, sol, fr_))
         ms = np.array([c[0] for c in cold]) * 1e3
         ferr = np.array([abs(c[1].force[0] - c[2].force[0]) / c[2].force[0] for c in cold])
-        print(f"data-driven nonlinear static solve, RBF polynomial {polynomial!r}, cold (linear start, whole load) on the "
+        tag = " (the default)" if polynomial == DEFAULTS["rbf_polynomial"] else ""
+        print(f"data-driven nonlinear static solve, RBF polynomial {polynomial!r}{tag}, cold (linear start, whole load) on the "
               f"{len(cold)} example frames: median {np.median(ms):.0f} ms, max {ms.max():.0f} ms incl. the linear start; "
               f"Newton iterations {[c[1].iterations for c in cold]}, converged {sum(c[1].extra['converged'] for c in cold)}"
               f"/{len(cold)}; |force - measured| / measured at the examples' own loads: median {np.median(ferr):.1%}, "

@@ -73,7 +73,7 @@ properties:
           cv_examples: {description: "examples (the deepest) the cross-validation runs on", type: integer, minimum: 1, default: 2}
           ridge: {description: "weight of the ridge to the homogeneous fit (keeps the constant mode determined)", type: number, minimum: 0, default: 1.0e-3}
           merge_radius: {description: "strain distance under which two RBF samples of an element are merged", type: number, minimum: 0, default: 2.0e-3}
-          rbf_polynomial: {description: "polynomial term of the strain-space RBF phi(r) = r: constant (its standard, conditionally positive definite form; the default) or none (the notes' bare M x M system, which folds beyond the samples)", enum: [constant, none], default: constant}
+          rbf_polynomial: {description: "polynomial term of the strain-space RBF phi(r) = r: none (the notes' bare M x M system; the default: it predicted held-out pokes better) or constant (phi = r's conditionally positive definite form: a nonlinear solve that converges more often on the synthetic bench; docs/tissue.md)", enum: [none, constant], default: none}
           load_steps: {description: Neo-Hookean load increments, type: integer, minimum: 1, default: 4}
           dd_load_steps: {description: "data-driven load increments (1: Newton from the small-strain linear state)", type: integer, minimum: 1, default: 1}
           dd_tol: {description: "data-driven Newton tolerance: last step / largest displacement", type: number, exclusiveMinimum: 0, default: 1.0e-3}

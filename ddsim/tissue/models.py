@@ -179,7 +179,7 @@ def example_strains(body, results):
     return np.array([body.mesh.strain(r.solutions[-1].u) for r in results])
 
 
-def build_rbf(strains, qs, n, merge_radius, polynomial="constant"):
+def build_rbf(strains, qs, n, merge_radius, polynomial="none"):
     """Samples (eps_i, p_i) per element -> the per-element RBF systems (rbf.fit_rbf)."""
     vals = np.stack([np.stack([q[:n], q[n:]], axis=1) for q in qs])       # (M, n, 2)
     return rbf.fit_rbf(strains, vals, merge_radius, polynomial)

@@ -1,13 +1,14 @@
 """Strain-space interpolation of per-element material parameters (Bickel et al. 2009, notes ch. 4).
 
-Per element, p(eps) = sum_i w_i phi(||eps - eps_i||) + c with the biharmonic kernel phi(r) = r
-[Carr et al. 01]. phi(r) = r is conditionally positive definite of order 1, so its standard form
-carries a constant c with sum_i w_i = 0: the (M + 1) x (M + 1) system [[Phi, 1], [1^T, 0]]
-(`polynomial="constant"`, the default). The notes' slide solves the bare M x M system Phi w = p(eps_i)
-(`polynomial="none"`; the distance matrix of distinct points is nonsingular too), but without the
-constant the interpolant is a V outside the samples: in 1-D with two samples its slope beyond them
-is -(p_1 + p_2)/d instead of 0, so the modulus rises steeply as the strain falls below the smallest
-sample, the secant stress E(eps) eps folds there, and the nonlinear solve cycles (docs/tissue.md).
+Per element, p(eps) = sum_i w_i phi(||eps - eps_i||) with the biharmonic kernel phi(r) = r
+[Carr et al. 01], w from the notes' M x M system Phi w = p(eps_i) (`polynomial="none"`, the
+default; the distance matrix of distinct points is nonsingular). phi(r) = r is conditionally
+positive definite of order 1, and its standard form carries a constant c with sum_i w_i = 0, the
+(M + 1) x (M + 1) system [[Phi, 1], [1^T, 0]] (`polynomial="constant"`). The two differ beyond the
+samples: in 1-D with two samples the bare form's slope there is -(p_1 + p_2)/d (a V, up to the
+clip at the largest sample), the constant form's 0. The V makes the secant stress E(eps) eps fold
+below the smallest sample and the nonlinear solve cycle on a synthetic bench, but its rise towards
+the stiffest sample predicted held-out pokes of the stiffening rig pillows better (docs/tissue.md).
 Two practical guards, both documented in docs/tissue.md: samples of one element closer than
 `merge_radius` in strain are averaged into one (examples that barely strain an element all sit
 near eps = 0, and near-duplicate centres make Phi singular), and evaluations are clipped to the
@@ -55,9 +56,9 @@ def _merge(eps, vals, radius):
 POLYNOMIALS = ("constant", "none")
 
 
-def fit_rbf(eps, values, merge_radius=1e-3, polynomial="constant"):
-    """Solve Phi w = p(eps_i) of every element (notes ch. 4), with the constant term of phi(r) = r
-    ([[Phi, 1], [1^T, 0]] [w; c] = [p; 0]) unless `polynomial` is "none" (the bare M x M system).
+def fit_rbf(eps, values, merge_radius=1e-3, polynomial="none"):
+    """Solve Phi w = p(eps_i) of every element (notes ch. 4): the bare M x M system, or with
+    `polynomial="constant"` the constant term of phi(r) = r ([[Phi, 1], [1^T, 0]] [w; c] = [p; 0]).
 
     eps: (M, n, 6) strain of each element in each example; values: (M, n, k) fitted parameters."""
     if polynomial not in POLYNOMIALS:

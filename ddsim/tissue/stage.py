@@ -27,7 +27,7 @@ DEFAULTS = {
     "cv_examples": 2,                # examples (the deepest ones) the cross-validation runs on
     "ridge": 1e-3,
     "merge_radius": 2e-3,            # strain distance under which two RBF samples of an element merge
-    "rbf_polynomial": "constant",    # the RBF's polynomial term: "constant" (phi = r's standard form) or "none" (the notes' M x M)
+    "rbf_polynomial": "none",        # the RBF's polynomial term: "none" (the notes' M x M) or "constant" (phi = r's standard form)
     "load_steps": 4,                 # Neo-Hookean load increments
     "dd_load_steps": 1,              # data-driven load increments (Newton from the small-strain linear state)
     "dd_tol": 1e-3,                  # data-driven Newton: last step / largest displacement
