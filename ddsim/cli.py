@@ -139,7 +139,25 @@ def parser():
     return p
 
 
+# BLAS libraries' own thread counts; OMP_NUM_THREADS is left to the stages whose OpenMP code scales
+BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
+
+
+def one_blas_thread():
+    """One BLAS thread per ddsim process (DDSIM_BLAS_THREADS overrides), set before numpy loads.
+    Snakemake exports OMP_NUM_THREADS = the rule's threads, which OpenBLAS takes; ddsim's dense
+    work is many small matrices, where BLAS threads spin instead of helping (make run's pillow
+    data-driven fit: 39 s with one thread, 120 s wall / 175 s CPU with two on a 2-core machine,
+    725 s when it was loaded), and its parallelism is worker processes (`ddsim fit --threads`)."""
+    if "numpy" in sys.modules:          # in-process callers (tests) keep what they have
+        return
+    n = os.environ.get("DDSIM_BLAS_THREADS", "1")
+    for k in BLAS_THREAD_VARS:
+        os.environ[k] = n
+
+
 def main(argv=None):
+    one_blas_thread()
     args = parser().parse_args(argv)
     try:
         args.func(args)

@@ -3,8 +3,12 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
-import pytest
+from ddsim.cli import one_blas_thread
+
+one_blas_thread()       # as every `ddsim` process does; the tests call stages in-process too
+
+import numpy as np  # noqa: E402  (after the BLAS thread count)
+import pytest  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 

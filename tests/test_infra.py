@@ -132,3 +132,17 @@ def test_ci_runs_what_the_readme_says():
     assert "set -euo pipefail" in ci and "make test" in ci
     readme = (ROOT / "README.md").read_text()
     assert "make run" in readme and "make test" in readme
+
+
+def test_ddsim_processes_run_one_blas_thread_whatever_snakemake_exports():
+    """Snakemake exports OMP_NUM_THREADS = the rule's threads; a `ddsim` process pins its BLAS to
+    one thread (small dense matrices: threads only spin), unless DDSIM_BLAS_THREADS says otherwise."""
+    code = ("import sys; from ddsim.cli import one_blas_thread; one_blas_thread(); import os; "
+            "print(os.environ['OPENBLAS_NUM_THREADS'], os.environ['OMP_NUM_THREADS'])")
+    env = {**os.environ, "OMP_NUM_THREADS": "2"}
+    env.pop("DDSIM_BLAS_THREADS", None)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["1", "2"]
+    env["DDSIM_BLAS_THREADS"] = "2"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["2", "2"]
