@@ -42,20 +42,23 @@ def test_bad_regions_name_their_key(bad, key):
         regions.check_regions(bad)
 
 
-def test_region_jacobian_matches_finite_differences(box):
+@pytest.mark.parametrize("stiffening", [False, True])
+def test_region_jacobian_matches_finite_differences(box, stiffening):
     body, exp = box
     cent = body.X[body.mesh.tets].mean(1)
     frac = (np.linalg.norm(cent - [0.03, 0.03, 0.015], axis=1) < 0.012)[None].astype(float)
     frames = [(exp, fr) for fr in exp.frames]
-    th = np.array([np.log(2e4), np.log(3.0), 0.3, 1e-4, -5e-5])      # + the two frames' depth offsets (m)
-    r, J, rows, act = regions.evaluate(body, frames, frac, th)
-    assert J.shape == (len(r), 5) and rows.sum() == 2
-    for j in range(5):
-        h = 1e-6 if j < 3 else 1e-6 * 1e-3
-        d = np.zeros(5)
+    # (log E_rest, log ratio, logit 2nu, [kappa,] the two frames' depth offsets (m))
+    th = np.array([np.log(2e4), np.log(3.0), 0.3] + ([1.5] if stiffening else []) + [1e-4, -5e-5])
+    p = len(th) - 2
+    r, J, rows, act = regions.evaluate(body, frames, frac, th, stiffening=stiffening)
+    assert J.shape == (len(r), len(th)) and rows.sum() == 2
+    for j in range(len(th)):
+        h = 1e-6 if j < p else 1e-6 * 1e-3
+        d = np.zeros(len(th))
         d[j] = h
-        rp = regions.evaluate(body, frames, frac, th + d, active=act, jacobian=False)[0]
-        rm = regions.evaluate(body, frames, frac, th - d, active=act, jacobian=False)[0]
+        rp = regions.evaluate(body, frames, frac, th + d, active=act, jacobian=False, stiffening=stiffening)[0]
+        rm = regions.evaluate(body, frames, frac, th - d, active=act, jacobian=False, stiffening=stiffening)[0]
         assert np.allclose((rp - rm) / (2 * h), J[:, j], rtol=1e-4, atol=1e-6 * np.abs(J).max())
 
 

@@ -37,6 +37,7 @@ DEFAULTS = {
     "region_frames": 2,              # shallowest touching frames per fitting bundle the region model is fitted to
     "region_refine": True,           # region posterior: the mesh's discretization error from the once-split mesh
     "depth_sigma_factor": 1.0,       # region posterior: each frame's disc depth is uncertain by this x the position noise
+    "region_stiffening": False,      # region posterior: moduli x exp(kappa depth/radius), E = the zero-depth limit (wider intervals)
     "max_iter": 30,
     "posterior": {"walkers": 24, "steps": 600, "burn": 200},
 }
@@ -386,7 +387,7 @@ def _fit_data_driven(body, exps, q_h, s, result, seed, pc, t0, post_exps=None, s
         + (f", discretization error from the {refined[0].mesh.n_elements}-element split mesh" if refined else ""))
     rf, chain, lp, acc, qs, pnames = regions.region_posterior(
         body, frames, frac, names, q_h, seed, pc["walkers"], pc["steps"], pc["burn"], max_iter=s["max_iter"],
-        refined=refined, depth_sigma_factor=float(s["depth_sigma_factor"]))
+        refined=refined, depth_sigma_factor=float(s["depth_sigma_factor"]), stiffening=bool(s["region_stiffening"]))
     ref = {}
     fit_vals = regions.quantities(rf.theta[None], names)
     for key, smp in qs.items():
