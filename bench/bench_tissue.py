@@ -4,7 +4,7 @@ elements (the notes: ~20 min per example), one data-driven nonlinear static solv
 tetrahedralize stage on a rig bundle's rest surface.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/bench_tissue.py [--large] [--bundle results/pillow/measured/poke_01]
-    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_tissue.py --coverage 20 [--world-elements 1500]
+    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_tissue.py --coverage 20 [--world-elements 6000] [--depth-stiffening]
 
 --coverage N: N seeded virtual-rig datasets (rig.virtual.tissue: its own mesh, the foam pillow's
 stiffening neo-Hookean truth with its stiff inclusion, sensor noise), each fitted with the
@@ -216,7 +216,8 @@ if __name__ == "__main__":
     ap.add_argument("--bundle", help="a solid bundle folder: also time stage tetrahedralize on its rest surface")
     ap.add_argument("--epsilon-rel", type=float, default=1e-3)
     ap.add_argument("--coverage", type=int, default=0, help="only the coverage study over this many seeded datasets")
-    ap.add_argument("--world-elements", type=int, default=1500)
+    ap.add_argument("--world-elements", type=int, default=6000,
+                    help="coverage: the world's tet mesh (finer than the fitter's; 1,500 is ~1.37x stiffer than the split fit)")
     ap.add_argument("--tet-elements", type=int, default=1500)
     ap.add_argument("--no-refine", action="store_true", help="coverage: no discretization error term")
     ap.add_argument("--depth-stiffening", action="store_true",

@@ -127,8 +127,8 @@ def test_fit_tissue_config_block():
 
 
 def test_region_intervals_cover_the_truth_on_virtual_rig_data(tmp_path):
-    """Coverage on small specimens: three seeded virtual-rig pillows (the rig's own coarse mesh, the
-    foam truth with stiffening and its inclusion of ratio 4, sensor noise), three 30 mm pokes to 2
+    """Coverage on small specimens: three seeded virtual-rig pillows (the rig's own 3,000-element mesh,
+    finer than the ~900-tet fit; the foam truth with stiffening and its inclusion of ratio 4, sensor noise), three 30 mm pokes to 2
     and 4 mm each, the inclusion's ellipsoid as the user's region. The truth in the model's terms is
     the truth's small-strain E averaged over the region and over the rest (regions.truth_average).
     Three seeds cannot measure a 90 % coverage (and fTetWild's mesh differs from run to run), so this
@@ -136,14 +136,15 @@ def test_region_intervals_cover_the_truth_on_virtual_rig_data(tmp_path):
     bound that fails by chance in ~0.5 % of runs at the bench's per-seed rates (both missed 2/20,
     one of them 2/20): at least 2 of the 6 ratio and E_lump intervals hold the truth; and the ratio's
     interval must say something (within a factor 30). bench/bench_tissue.py --coverage 20 is the real
-    count. E_rest is not covered: a coarse virtual world is itself stiffer than its nominal material
-    (docs/tissue.md, Known limits), so its interval is only held to a band around that bias."""
+    count. E_rest is not always covered (the foam stiffens between the frames and a coarse world is
+    stiffer than its nominal material: docs/tissue.md, Known limits), so its interval is only held
+    to a band around that bias."""
     import sys
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bench"))
     from bench_tissue import coverage_dataset
     hits, widths, rest = {}, [], []
     for seed in (1, 2, 3):
-        out, info = coverage_dataset(seed, str(tmp_path / f"s{seed}"), world_elements=1000, tet_elements=900,
+        out, info = coverage_dataset(seed, str(tmp_path / f"s{seed}"), world_elements=3000, tet_elements=900,
                                      posterior=(16, 300, 100))
         print(seed, info["elements"], {k: (np.round(ci, 3).tolist(), round(t, 3)) for k, (ci, _, _, t) in out.items()})
         for k, (ci, _, _, truth) in out.items():
