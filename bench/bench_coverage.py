@@ -9,6 +9,10 @@ positions, clip poses, per-frame load-cell gain, per-cord load-cell offset, cord
 world is the same in every variant (a noise-free and a noisy capture consume their random streams
 identically, rig/virtual/sensors.py), so per seed the variants differ only by the noise switched
 off. The truth is read here only, never by the fitter."""
+from ddsim.cli import one_blas_thread
+
+one_blas_thread()      # as in a `ddsim` process: BLAS on one thread (before numpy loads)
+
 import argparse
 import tempfile
 import time

@@ -6,6 +6,10 @@ rate over seeds for each hidden cause (and the null).
 """
 from __future__ import annotations
 
+from ddsim.cli import one_blas_thread
+
+one_blas_thread()      # as in a `ddsim` process: BLAS on one thread (before numpy loads)
+
 import argparse
 import json
 import sys

@@ -7,6 +7,10 @@ pokes as tests/test_diagnose_solid.py, captured, tetrahedralized and diagnosed i
 (the test's world has 3,000 elements, its fit mesh asks for 2,500 (~1,500); a 10,000-element world
 costs ~160 s CPU to capture against ~17 s; bench/measure_solid_null_mesh.py measures the null's
 excess against both.) Prints per dataset the finding, gain, z, location error and CPU seconds, then the rates."""
+from ddsim.cli import one_blas_thread
+
+one_blas_thread()      # as in a `ddsim` process: BLAS on one thread (before numpy loads)
+
 import argparse
 import json
 import sys

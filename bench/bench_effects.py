@@ -16,6 +16,10 @@ elements (hysteresis substeps, rate substep halving), and a PNG of the ratios.
 """
 from __future__ import annotations
 
+from ddsim.cli import one_blas_thread
+
+one_blas_thread()      # as in a `ddsim` process: BLAS on one thread (before numpy loads)
+
 import argparse
 import sys
 import time

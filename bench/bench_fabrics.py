@@ -3,6 +3,10 @@ tables as the world's truth): fit each model on the five fitting experiments, va
 corner pulls, print mean vertex error (mm) per fabric and model, and the best model's.
 The notes report 0.89-3.24 mm for Wang et al.'s model on real cloth.
 Usage: python bench/bench_fabrics.py [model ...]   (default: stvk soft_constraints spring)"""
+from ddsim.cli import one_blas_thread
+
+one_blas_thread()      # as in a `ddsim` process: BLAS on one thread (before numpy loads)
+
 import sys
 import tempfile
 import time

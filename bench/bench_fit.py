@@ -8,6 +8,10 @@ shared machine the CPU time is the reproducible figure.
 Usage: python bench/bench_fit.py [divisions] [--world-divisions N] [--models stvk,spring,...]
                                  [--bundles DIR] [--posterior] [--threads 2] [--coarse N]
 """
+from ddsim.cli import one_blas_thread
+
+one_blas_thread()      # as in a `ddsim` process: BLAS on one thread (before numpy loads)
+
 import argparse
 import resource
 import tempfile

@@ -2,6 +2,10 @@
 seconds (wall and CPU: on a shared machine the CPU time is the reproducible figure), Newton iterations,
 and the growth exponent of the cost (goal: no faster than n^1.5). The first solve on a mesh includes
 building the Hessian's sparsity pattern (once per mesh)."""
+from ddsim.cli import one_blas_thread
+
+one_blas_thread()      # as in a `ddsim` process: BLAS on one thread (before numpy loads)
+
 import time
 
 import numpy as np

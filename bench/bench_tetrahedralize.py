@@ -4,6 +4,10 @@ reproducible, so the second run shows the spread). Prints time, count, quality, 
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/bench_tetrahedralize.py
 """
+from ddsim.cli import one_blas_thread
+
+one_blas_thread()      # as in a `ddsim` process: BLAS on one thread (before numpy loads)
+
 import time
 
 import numpy as np

@@ -17,6 +17,10 @@ are synthetic (a stiff inclusion, 0.3 mm marker noise) - this measures speed, no
 """
 from __future__ import annotations
 
+from ddsim.cli import one_blas_thread
+
+one_blas_thread()      # as in a `ddsim` process: BLAS on one thread (before numpy loads)
+
 import argparse
 import resource
 import time

@@ -13,6 +13,10 @@
     OMP_NUM_THREADS=1 .venv/bin/python bench/bench_wang.py [--fabrics all|denim,ivory,...]
         [--skip-cost] [--divisions 12] [--out DIR] [--data-only]
 """
+from ddsim.cli import one_blas_thread
+
+one_blas_thread()      # as in a `ddsim` process: BLAS on one thread (before numpy loads)
+
 import argparse
 import json
 import os

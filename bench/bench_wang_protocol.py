@@ -13,6 +13,10 @@ Run with OMP_NUM_THREADS=1; capture output goes to a temporary folder.
 """
 from __future__ import annotations
 
+from ddsim.cli import one_blas_thread
+
+one_blas_thread()      # as in a `ddsim` process: BLAS on one thread (before numpy loads)
+
 import argparse
 import sys
 import tempfile

@@ -5,6 +5,10 @@ Prints per mesh: elements, in-sample whitened SSE / rows, held-out whitened SSE 
 stiffening gain and z, fitted E, CPU s.
 
     .venv/bin/python bench/measure_solid_null_mesh.py --seed 700 --world-elements 3000 --fit 2500 5000 10000"""
+from ddsim.cli import one_blas_thread
+
+one_blas_thread()      # as in a `ddsim` process: BLAS on one thread (before numpy loads)
+
 import argparse
 import json
 import sys
