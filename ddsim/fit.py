@@ -593,17 +593,19 @@ def fit_model(bundles, model_name, divisions=12, max_knots=3, max_iter=40, frame
         log(f"{model_name}: stage {stage} on {', '.join(e.name for e in sel)}")
         p = Problem(sel, curves, values, free, cache, threads=threads)
         cost = None
-        if pre is not None and stage in MULTILEVEL_STAGES:
-            try:
-                cost, hist = refine_stage(p, max_iter)
-            except SolveError as err:   # the coarse values do not simulate here: the whole search
-                log(f"  refinement failed ({err}); incremental fit on the fitting grid")
-                p.forget()
-                p.curves, p.values = dict(curves), dict(values)
-        if cost is None:
-            cost, hist = fit_stage(p, max_knots, max_iter)
-        p.evaluate(p.pack(), jacobian=False)      # leave the cache at the fitted parameters
-        p.close()
+        try:
+            if pre is not None and stage in MULTILEVEL_STAGES:
+                try:
+                    cost, hist = refine_stage(p, max_iter)
+                except SolveError as err:   # the coarse values do not simulate here: the whole search
+                    log(f"  refinement failed ({err}); incremental fit on the fitting grid")
+                    p.forget()
+                    p.curves, p.values = dict(curves), dict(values)
+            if cost is None:
+                cost, hist = fit_stage(p, max_knots, max_iter)
+            p.evaluate(p.pack(), jacobian=False)      # leave the cache at the fitted parameters
+        finally:
+            p.close()                                 # the worker processes, also when a stage fails
         curves, values = p.curves, p.values
         stages.append({"stage": stage, "experiments": [e.name for e in sel], "cost": cost,
                        "evaluations": p.n_evals, "history": hist})
