@@ -535,6 +535,11 @@ def diagnose(bundles, cfg=None, progress=True):
         raise ValueError("diagnose: no fitting experiment (role: fit) among the bundles")
     b = opts["baseline"]
     spec = baseline_spec(b["model"], b["isotropic"], b["bending_isotropic"])
+    if all(e.type == "bend" for e in data.exps):
+        # bend tests do not determine the membrane: fitted to them, its stiffness ran to the lower
+        # bound (0.01 N/m), the sample stretched to twice its length and frame solves failed
+        spec = spec.copy(held=tuple(cand.MEMBRANE))
+        log(f"no membrane test: {', '.join(cand.MEMBRANE)} held at the baseline's values")
     baseline_covers = cand.covers(spec)
     log(f"baseline {b['model']} (covers: {', '.join(baseline_covers) or 'nothing'}) on "
         f"{', '.join(e.name for e in data.exps)}")

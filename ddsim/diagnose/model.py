@@ -54,6 +54,7 @@ class Spec:
     patch: dict | None = None                        # {"amp", "center" (2,), "radius"}
     bias: dict | None = None                         # load-cell (cord name) -> N
     time_offset: float | None = None
+    held: tuple = ()                                 # curves kept at their values: no experiment tests them
 
     def copy(self, **kw):
         out = replace(self, curves=dict(self.curves), values={k: np.array(v, float) for k, v in self.values.items()},
@@ -77,7 +78,7 @@ class Spec:
 
     @property
     def free_curves(self):
-        return [c for c in self.curves if c not in self.ties]
+        return [c for c in self.curves if c not in self.ties and c not in self.held]
 
     # parameter vector: log curve values, then linear effect parameters
     def layout(self):
@@ -143,6 +144,9 @@ class Spec:
         d = {"base": self.base, "ties": dict(self.ties),
              "curves": {c: {"knots": self.curves[c].knots.tolist(), "values": np.asarray(self.values[c]).tolist()}
                         for c in self.free_curves}}
+        if self.held:
+            d["held"] = {c: {"knots": self.curves[c].knots.tolist(), "values": np.asarray(self.values[c]).tolist()}
+                         for c in self.held if c not in self.ties}
         for name in ("friction", "viscosity", "poisson", "time_offset"):
             if getattr(self, name) is not None:
                 d[name] = float(getattr(self, name))
