@@ -191,6 +191,7 @@ def stretch_data(tmp_path_factory):
 
 
 @pytest.mark.parametrize("extra", [{}, {"friction": 0.5}, {"viscosity": 20.0}, {"poisson": 30.0},
+                                   {"poisson": -30.0, "ties": {"bend_weft": "bend_warp"}},   # untied stretch
                                    {"time_offset": 0.3}, {"bias": {"pull": 0.02}},
                                    {"patch": {"amp": 0.5, "center": np.array([0.05, 0.05]), "radius": 0.02}}])
 def test_simulated_observations_jacobian_matches_finite_differences(stretch_data, extra):
@@ -217,6 +218,40 @@ def test_simulated_observations_jacobian_matches_finite_differences(stretch_data
         fd = (fp - fm) / (2 * h)
         err = np.nanmax(np.abs(fd - sim.J[..., i]))
         assert err <= rel_tol * np.nanmax(np.abs(fd)) + 1e-7, (spec.names()[i], err, np.nanmax(np.abs(fd)))
+
+
+def test_poisson_is_fitted_as_a_ratio_of_the_zero_strain_stiffnesses():
+    """k = rho sqrt(k_uu(0) k_vv(0)): pack gives rho, unpack keeps rho with the new curves (k in N/m in
+    the spec and the json), and the fit's bounds keep |rho| below 1 (energy positive definite)."""
+    from ddsim.diagnose.fitting import _bounds
+    from ddsim.diagnose.model import POISSON_RATIO_MAX, poisson_scale
+    spec = baseline_spec("stvk", isotropic=False).copy(poisson=30.0)
+    spec.values["stretch_warp"], spec.values["stretch_weft"] = np.array([150.0]), np.array([200.0])
+    names, q = spec.names(), spec.pack()
+    i, iw = names.index("poisson ratio"), names.index("log stretch_warp[0]")
+    assert poisson_scale(spec)[0] == pytest.approx(np.sqrt(150.0 * 200.0))
+    assert q[i] == pytest.approx(30.0 / np.sqrt(150.0 * 200.0))
+    q[iw] += np.log(4.0)                                   # warp x 4: the scale, and k, x 2
+    assert spec.unpack(q).poisson == pytest.approx(60.0)
+    assert spec.unpack(spec.pack()).poisson == pytest.approx(30.0)
+    d = spec.to_json()
+    assert d["poisson"] == pytest.approx(30.0) and d["poisson_ratio"] == pytest.approx(30.0 / np.sqrt(3e4))
+    lo, hi = _bounds(spec)
+    assert -lo[i] == hi[i] == POISSON_RATIO_MAX < 1.0
+
+
+def test_a_solve_over_its_hessian_budget_fails_at_once(stretch_data):
+    """A trial model's frame solve stops at its budget of Hessian assemblies (NewtonBudget, a
+    SolveError), not after the full Newton iteration count."""
+    from ddsim.diagnose.model import NewtonBudget, safe_simulate, simulate
+    e = stretch_data.exps[0]
+    st = stretch_data.streams[e.name]
+    spec = baseline_spec("stvk").copy(poisson=20.0)
+    spec.values["stretch_warp"] = np.array([150.0])
+    assert not isinstance(safe_simulate(e, st, spec, {}, jacobian=False), Exception)
+    with pytest.raises(NewtonBudget):
+        simulate(e, st, spec, {}, jacobian=False, budget=1)
+    assert isinstance(safe_simulate(e, st, spec, {}, jacobian=False, budget=1), NewtonBudget)
 
 
 def test_untying_after_a_knot_keeps_curves_and_values_consistent(stretch_data):

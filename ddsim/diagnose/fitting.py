@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ddsim.diagnose.model import Spec, safe_simulate, sigma
+from ddsim.diagnose.model import POISSON_RATIO_MAX, TRIAL_NEWTON_BUDGET, Spec, safe_simulate, sigma
 
 FRAME_OUTLIER = 6.0        # a frame this many times the median frame residual is a glitch, not data
 HUBER = 3.0                # whitened residual beyond which a sample is down-weighted (Huber loss)
@@ -42,13 +42,14 @@ class Evaluation:
     row_frame: np.ndarray = None
 
 
-def evaluate(data: Data, spec: Spec, masks, weights=None, jacobian=True):
+def evaluate(data: Data, spec: Spec, masks, weights=None, jacobian=True, budget=None):
     """Residuals of `spec` on the masked frames (all frames are simulated: history matters).
-    weights: robust weights {name: (T, P)}; returns None if a simulation fails."""
+    weights: robust weights {name: (T, P)}; budget: Hessian assemblies per frame solve (None: no
+    limit); returns None if a simulation fails."""
     rs, Js, per, sims, index, rexp, rfr = [], [], {}, {}, [], [], []
     for ie, e in enumerate(data.exps):
         data.n_sims += 1
-        sim = safe_simulate(e, data.streams[e.name], spec, data.cache, jacobian)
+        sim = safe_simulate(e, data.streams[e.name], spec, data.cache, jacobian, budget=budget)
         if isinstance(sim, Exception):
             log(f"  simulation failed for {e.name}: {sim}")
             return None
@@ -125,10 +126,39 @@ def _bounds(spec: Spec):
         elif kind == "friction_width":
             lo.append(np.log(0.02))
             hi.append(np.log(1.0))
+        elif kind == "poisson":                       # k^2 < k_uu k_vv, with a margin (model.POISSON_RATIO_MAX)
+            lo.append(-POISSON_RATIO_MAX)
+            hi.append(POISSON_RATIO_MAX)
         else:
             lo.append(-np.inf)
             hi.append(np.inf)
     return np.asarray(lo), np.asarray(hi)
+
+
+def _stability_limited(spec: Spec):
+    """Per packed parameter: whether its bound is a stability limit (the coupling's |rho| < 1, see
+    model.POISSON_RATIO_MAX) rather than a physical floor like friction >= 0. A trial step past it
+    is not clipped onto the bound but declined unsimulated: the clipped point is a near-singular
+    model (a CI trial there took 5 s for a cost 3x the current one), and until the damping has
+    shortened the step, every try would land on that same point."""
+    flags = [np.full(n, kind == "poisson") for kind, _, n in spec.layout()]
+    return np.concatenate(flags) if flags else np.zeros(0, bool)
+
+
+def _damped_step(A, g, D, mu, inside, tries=40):
+    """Levenberg-Marquardt step -(A + mu D)^-1 g, mu raised until the system solves (x10) and
+    inside(step) holds (x4): (step, mu), step None if no mu within `tries` gives one. Costs no
+    simulation."""
+    for _ in range(tries):
+        try:
+            step = -np.linalg.solve(A + mu * D, g)
+        except np.linalg.LinAlgError:
+            mu *= 10
+            continue
+        if inside(step):
+            return step, mu
+        mu *= 4
+    return None, mu
 
 
 def levenberg_marquardt(data: Data, spec: Spec, masks, weights=None, max_iter=20, tol=1e-5, robust=True,
@@ -140,6 +170,7 @@ def levenberg_marquardt(data: Data, spec: Spec, masks, weights=None, max_iter=20
     free = np.ones(len(q), bool)
     if fixed is not None:
         free[list(fixed)] = False
+    limited = _stability_limited(spec)[free]
     ev = evaluate(data, spec, masks, weights)
     if ev is None:
         raise RuntimeError("the starting model does not simulate")
@@ -156,17 +187,22 @@ def levenberg_marquardt(data: Data, spec: Spec, masks, weights=None, max_iter=20
         g = J.T @ ev.r
         D = np.diag(np.maximum(np.diag(A), 1e-12 * max(np.max(np.diag(A)), 1e-30)))
         accepted = False
+        qf, lf, hf = q[free], lo[free], hi[free]
+
+        def inside(step):
+            t = qf + step
+            return bool(np.all(~limited | ((t >= lf) & (t <= hf))))
+
         for _ in range(8):
-            try:
-                step = -np.linalg.solve(A + mu * D, g)
-            except np.linalg.LinAlgError:
-                mu *= 10
-                continue
+            step, mu = _damped_step(A, g, D, mu, inside)
+            if step is None:
+                break
             qn = q.copy()
             qn[free] = np.clip(q[free] + step, lo[free], hi[free])
             trial = spec.unpack(qn)
             cache_backup = dict(data.cache)
-            evn = evaluate(data, trial, masks, weights, jacobian=False)
+            # a trial that does not simulate is rejected like one that does not descend: cap its solves
+            evn = evaluate(data, trial, masks, weights, jacobian=False, budget=TRIAL_NEWTON_BUDGET)
             cn = np.inf if evn is None else float(evn.r @ evn.r)
             if cn < cost:
                 accepted = True

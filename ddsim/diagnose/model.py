@@ -14,7 +14,11 @@ and a score test on the baseline's residuals needs only the Jacobian columns the
   frame, so the term adds no negative stiffness).
 - viscosity eta (N s/m): Kelvin-Voigt stress eta d eps/dt, backward Euler between frames:
   energy eta / (2 dt) sum A (eps - eps_prev)^2 (the previous frame's simulated strain).
-- poisson k (N/m): the warp-weft coupling k G_uu G_vv the diagonalized St.VK leaves out.
+- poisson k (N/m): the warp-weft coupling k G_uu G_vv the diagonalized St.VK leaves out, fitted
+  as rho = k / sqrt(k_uu(0) k_vv(0)) (like a Poisson ratio; the virtual rig's own measure) with
+  |rho| <= POISSON_RATIO_MAX: the membrane energy's Hessian in (G_uu, G_vv), [[k_uu, k], [k, k_vv]],
+  is positive definite only while k^2 < k_uu k_vv (Cauchy-Schwarz); past that the energy is
+  indefinite and the frames' Newton solves fail.
 - patch a: membrane and bending stiffness times 1 + a b(u), b a smooth disc of given centre and radius.
 - bias b (N) per load cell: the cord pulls with (reading - b).
 - time_offset d (s): the force reading at time t is the force at t + d.
@@ -36,6 +40,19 @@ ABS_EPS = 2e-3             # smoothing of |eps| in the friction term (strain)
 DAHL_WIDTH = 0.15          # Dahl state relaxes over this fraction of the experiment's peak load
 POSITION_FLOOR = 1e-4      # m: residual scale when a bundle states no position noise
 PATCH_EDGE = 0.25          # smooth edge of the patch, as a fraction of its radius
+# bound on |rho| = |k| / sqrt(k_uu(0) k_vv(0)), a margin below 1: with k_uu = k_vv the softest
+# membrane mode (G_uu = -G_vv) keeps 10% of its stiffness
+POISSON_RATIO_MAX = 0.9
+COUPLED = ("stretch_warp", "stretch_weft")   # the curves of G_uu and G_vv that the coupling joins
+# Hessian assemblies a Levenberg-Marquardt trial's frame solve may take (fitting.levenberg_marquardt):
+# the trial solves of the CI poisson specimen took at most 124 (43 once no trial sits on the bound),
+# one that fails ~1050 (Scene.solve's 200 chord iterations, then 200 plain ones; ddsim.solve.newton),
+# so a trial that cannot simulate is given up at under a third of that
+TRIAL_NEWTON_BUDGET = 300
+
+
+class NewtonBudget(SolveError):
+    """A frame solve used up its budget of Hessian assemblies (Extended.budget)."""
 
 
 # --- specification --------------------------------------------------------------------------
@@ -106,12 +123,14 @@ class Spec:
                 q.append([self.bias[key]])
             elif kind == "friction_width":
                 q.append([np.log(self.friction_width)])
+            elif kind == "poisson":
+                q.append([self.poisson / poisson_scale(self)[0]])
             else:
                 q.append([getattr(self, kind)])
         return np.concatenate(q) if q else np.zeros(0)
 
     def unpack(self, q):
-        out, i = self.copy(), 0
+        out, i, rho = self.copy(), 0, None
         for kind, key, n in self.layout():
             v = q[i:i + n]
             if kind == "curve":
@@ -122,9 +141,13 @@ class Spec:
                 out.bias[key] = float(v[0])
             elif kind == "friction_width":
                 out.friction_width = float(np.exp(v[0]))
+            elif kind == "poisson":
+                rho = float(v[0])
             else:
                 setattr(out, kind, float(v[0]))
             i += n
+        if rho is not None:                    # relative to the unpacked curves
+            out.poisson = rho * poisson_scale(out)[0]
         return out
 
     def names(self):
@@ -136,6 +159,8 @@ class Spec:
                 out.append(f"bias {key} (N)")
             elif kind == "friction_width":
                 out.append("log friction_width")
+            elif kind == "poisson":
+                out.append("poisson ratio")
             else:
                 out.append(kind)
         return out
@@ -152,12 +177,32 @@ class Spec:
                 d[name] = float(getattr(self, name))
         if self.friction is not None:
             d["friction_width"] = float(self.friction_width)
+        if self.poisson is not None:
+            d["poisson_ratio"] = float(self.poisson / poisson_scale(self)[0])
         if self.patch is not None:
             d["patch"] = {"amp": float(self.patch["amp"]), "center_m": [float(c) for c in self.patch["center"]],
                           "radius_m": float(self.patch["radius"])}
         if self.bias is not None:
             d["bias_N"] = {k: float(v) for k, v in self.bias.items()}
         return d
+
+
+def poisson_scale(spec: Spec):
+    """sqrt(k_uu(0) k_vv(0)) (N/m), the scale of the coupling's stability bound |k| < sqrt(k_uu k_vv),
+    from the stretch curves at zero strain; and its derivative by the log control values of each
+    free curve, {curve: (n,)} (a tied weft adds into its master). One scale per model: a
+    strain-dependent one would make k a function of the positions. On a stiffening curve the
+    strain's own stiffness Psi'' = k + k' s is larger, so zero strain is where the bound is tightest."""
+    vals, cur = spec.resolved_values(), spec.resolved_curves()
+    k0, dlog = {}, {}
+    for c in COUPLED:
+        phi = cur[c].hat(np.zeros(1))[0][0]            # k(0) = phi(0) . values
+        k0[c] = float(phi @ vals[c])
+        m = spec.ties.get(c, c)
+        # d log sqrt(k_uu k_vv) / d log v_j = phi_j v_j / (2 k(0))
+        dlog[m] = dlog.get(m, 0.0) + 0.5 * phi * vals[c] / k0[c]
+    s = float(np.sqrt(k0[COUPLED[0]] * k0[COUPLED[1]]))
+    return s, {m: s * d for m, d in dlog.items()}
 
 
 def baseline_spec(base, isotropic=True, bending_isotropic=True, values=None):
@@ -304,9 +349,17 @@ def scaled_model(model: ClothModel, spec: Spec) -> ClothModel:
 class Extended:
     """Energy of a frame: the (scaled) cloth model plus friction, viscosity and Poisson terms."""
 
-    def __init__(self, model: ClothModel, spec: Spec, h=0.0, dt=None, prev=None, dh=0.0):
+    def __init__(self, model: ClothModel, spec: Spec, h=0.0, dt=None, prev=None, dh=0.0, budget=None):
         self.m, self.spec, self.h, self.dt, self.prev, self.dh = model, spec, h, dt, prev, dh
         self.membrane = [t for t in model.terms if t.curve in MEMBRANE]
+        # Scene.solve takes no iteration limit: the energy refuses Hessians beyond `budget` per solve
+        # instead (None: no limit), which ends the Newton solve (a SolveError) and the trial with it
+        self.budget, self.spent = budget, 0
+
+    def _charge(self):
+        self.spent += 1
+        if self.budget is not None and self.spent > self.budget:
+            raise NewtonBudget(f"no equilibrium within {self.budget} Hessian assemblies")
 
     def _strains(self, x):
         cache = {}
@@ -317,6 +370,8 @@ class Extended:
         return cache
 
     def energy(self, x, values=None, hessian=True):
+        if hessian:
+            self._charge()
         E, g, H = self.m.energy(x, hessian=hessian)
         s = self.spec
         fr = s.friction if s.friction is not None else 0.0
@@ -475,9 +530,10 @@ def curve_columns(model, spec: Spec, x):
     return out
 
 
-def simulate(exp, st: Streams, spec: Spec, cache=None, jacobian=True, tol=1e-9):
+def simulate(exp, st: Streams, spec: Spec, cache=None, jacobian=True, tol=1e-9, budget=None):
     """Simulate every frame in order (history terms need the previous one); first-order
-    sensitivities of the observations with respect to spec.pack() if `jacobian`."""
+    sensitivities of the observations with respect to spec.pack() if `jacobian`. `budget`: Hessian
+    assemblies per frame solve (Extended), None for no limit."""
     base = scaled_model(exp.scene.model, spec)
     layout = spec.layout()
     nq = sum(n for _, _, n in layout)
@@ -490,7 +546,7 @@ def simulate(exp, st: Streams, spec: Spec, cache=None, jacobian=True, tol=1e-9):
         bc = frame_bc(exp, st, f, spec)
         dt = float(st.times[f] - st.times[f - 1]) if f > 0 else None
         model = Extended(base, spec, h=float(hs[f]), dt=dt if dt and dt > 0 else None, prev=prev_strain,
-                         dh=float(dhs[f]))
+                         dh=float(dhs[f]), budget=budget)
         x0 = cache.get((exp.name, f)) if cache is not None else None
         fresh = initial_positions(exp, f, x_prev, bc_prev)
         try:
@@ -499,6 +555,7 @@ def simulate(exp, st: Streams, spec: Spec, cache=None, jacobian=True, tol=1e-9):
             if x0 is None:
                 raise
             # a cached start from another model can sit in another basin: start from the previous frame
+            model.spent = 0                     # (a solve of its own, with its own budget)
             x, _ = sc.solve(bc, fresh, model, tol=tol, label=f"{exp.name} frame {f}")
         if cache is not None:
             cache[(exp.name, f)] = x
@@ -520,12 +577,17 @@ def _frame_jacobian(exp, st, f, spec, model, bc, x, layout, prev_grads=None, dx_
     ecols = model.effect_columns(x)
     fjac = force_jacobian(exp, st, f, spec)
     R = np.zeros((sc.n_dof, sum(n for _, _, n in layout)))     # right-hand sides: dy = H^-1 R
+    dk = poisson_chain(spec)
     i = 0
     for kind, key, n in layout:
         if kind == "curve":
             if key in ccols:
                 R[:, i:i + n] = -(sc.Bt @ ccols[key])
-        elif kind in ("friction", "friction_width", "viscosity", "poisson", "patch"):
+            if key in dk:                   # k = rho sqrt(k_uu(0) k_vv(0)) moves with the curve
+                R[:, i:i + n] -= np.outer(sc.Bt @ ecols["poisson"], dk[key])
+        elif kind == "poisson":
+            R[:, i] = -(sc.Bt @ ecols[kind]) * dk["rho"]
+        elif kind in ("friction", "friction_width", "viscosity", "patch"):
             R[:, i] = -(sc.Bt @ ecols[kind])
         else:
             for k, dF in fjac.get((kind, key), []):
@@ -543,6 +605,16 @@ def _frame_jacobian(exp, st, f, spec, model, bc, x, layout, prev_grads=None, dx_
     if exp.proj is not None:
         dp = np.einsum("dk,pkq->pdq", exp.proj[1], dp)
     return dp, dx_flat
+
+
+def poisson_chain(spec: Spec):
+    """dk/d(packed parameter) of the coupling k = rho s (s = poisson_scale): {"rho": s} and, at
+    fixed rho, {curve: rho ds/dlog v (n,)}; empty without the term."""
+    if spec.poisson is None:
+        return {}
+    s, ds = poisson_scale(spec)
+    rho = spec.poisson / s
+    return {"rho": s, **{c: rho * d for c, d in ds.items()}}
 
 
 def sigma(exp):
