@@ -15,7 +15,8 @@ DESCRIPTIONS = {
                   "the loading direction of the load program",
     "strain_stiffening": "one more control point on the stretch curves at the largest strain reached",
     "anisotropy": "separate warp and weft stretch curves",
-    "poisson_coupling": "warp-weft coupling term k G_uu G_vv (N/m) in the membrane energy",
+    "poisson_coupling": ("warp-weft coupling term k G_uu G_vv (N/m) in the membrane energy, fitted as "
+                         "rho = k / sqrt(k_uu(0) k_vv(0)), |rho| <= 0.9"),
     "bending_nonlinearity": "one more control point on the bending curves at the largest curvature reached",
     "bending_anisotropy": "separate warp and weft bending curves",
     "rate_dependence": "Kelvin-Voigt viscous membrane stress eta d eps/dt (eta in N s/m)",
