@@ -154,3 +154,33 @@ def test_picture_frame_pure_shear_balances_the_cord():
     A = 0.01
     work = bc.forces[1] @ sc.frame.pin_motion(theta)[1][2]
     assert work == pytest.approx(A * 60.0 * np.sin(theta) * np.cos(theta), rel=1e-8)
+
+
+def test_a_bend_grid_has_a_vertex_row_on_the_table_edge_in_every_frame(tmp_path):
+    """The sample bends over the table edge; without a row there the coarse grid supports it on
+    the nearest row, up to half a cell away (1-4 mm of drape error at 10 divisions, docs/cloth.md)."""
+    from ddsim.cloth.experiment import edge_lines, fitting_mesh
+    from ddsim.io import read_bundle
+    from rig.virtual import capture
+    world = {"truth": {"synthetic": "stvk_isotropic"}, "divisions": 12, "seed": 3,
+             "noise": {"position_m": 3e-4, "force_rel": 0.01}}
+    capture({"name": "bend", "kind": "cloth", "world": world,
+             "experiment": {"name": "bend_warp", "type": "bend", "direction": "warp", "role": "fit"}},
+            tmp_path / "b", progress=False)
+    b = read_bundle(tmp_path / "b")
+    lines = edge_lines(b)
+    assert len(lines) == b.n_frames and {a for a, _ in lines} == {0}
+    mesh = fitting_mesh(b, 7)
+    us = np.unique(mesh.uv[:, 0])
+    s = b.supports[0]
+    t = np.asarray(b.clips[0].poses)[:, :3, 3]
+    # rest placement is flat along x = u + const: the row whose rest x plus the clip's measured
+    # translation lies on the edge face
+    X = np.asarray(b.rest_xyz)
+    slope, off = np.polyfit(np.asarray(b.rest_uv)[:, 0], X[:, 0], 1)
+    for f in range(b.n_frames):
+        x_rows = slope * us + off + t[f, 0]
+        assert np.min(np.abs(x_rows - s.edge_point[0])) < 1e-9
+    # a regular 7-division grid (14.3 mm rows) has no row within a few mm of most of these
+    plain = np.linspace(us.min(), us.max(), 8)
+    assert max(np.min(np.abs(slope * plain + off + t[f, 0])) for f in range(b.n_frames)) > 3e-3

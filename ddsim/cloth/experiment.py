@@ -94,8 +94,36 @@ def fitting_mesh(bundle, divisions: int, conform_round: bool = False) -> ClothMe
             x = np.sort(ctr[:, k])
             groups = np.split(x, np.flatnonzero(np.diff(x) > 0.25 * h) + 1) if x.size else []
             req[k].extend(float(g.mean()) for g in groups)
+    for k, x in edge_lines(bundle):
+        req[k].append(x)
     lines = [conforming_lines(lo[k], hi[k], int(n[k]), req[k]) for k in (0, 1)]
     return grid_mesh(0, 0, 0, 0, us=lines[0], vs=lines[1])
+
+
+def edge_lines(bundle):
+    """(axis, coordinate) of the material lines that lie on a support's edge in some frame (a bend
+    test pushes the sample over a table edge): the sample bends over the edge, and a grid that has
+    no vertex row there supports it on the row nearest the edge instead, up to half a cell away
+    (measured: 1-5 mm of drape error at 10-14 divisions against a rigid table). The sample is
+    taken as carried rigidly by its moving bar clips (their measured translations)."""
+    out = []
+    X, uv = np.asarray(bundle.rest_xyz, float), np.asarray(bundle.rest_uv, float)
+    A = np.column_stack([uv, np.ones(len(uv))])
+    for s in bundle.supports:
+        if s.edge_point is None:
+            continue
+        side = (X - np.asarray(s.edge_point, float)) @ np.asarray(s.edge_normal, float)
+        coef, *_ = np.linalg.lstsq(A, side, rcond=None)
+        a = int(np.argmax(np.abs(coef[:2])))
+        if abs(coef[a]) < 0.99 * np.linalg.norm(coef[:2]):
+            continue                           # the edge is not along a grid axis: no single line
+        for c in bundle.clips:
+            t = np.asarray(c.poses, float)[:, :3, 3]
+            if c.shape != "bar" or np.ptp(t, axis=0).max() <= 0.0:
+                continue
+            shift = t @ np.asarray(s.edge_normal, float)
+            out.extend((a, float(x)) for x in -(coef[2] + shift) / coef[a])
+    return out
 
 
 def _clip_edge(bundle, clip, a, near):
