@@ -31,6 +31,7 @@ import numpy as np
 from ddsim.cloth import wang as W
 from ddsim.cloth.experiment import build_experiment, fitting_grid
 from ddsim.fit import Problem, _frame_step, gauss_newton, optimize, scale_search, strain_range
+from ddsim.solve import SolveError
 
 PRIOR_SD = 0.7            # log: neighbouring entries differ by about a factor 2
 RIDGE_SD = 3.0            # log: every entry within a factor 20 of the start (makes the prior proper)
@@ -472,7 +473,7 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
     n_samples = int(pc.get("samples", 4000))
     noise = {k: max(float(b.noise.get(k, 0.0)) for b in fitb) for k in ("position_m", "force_rel", "force_offset_N")}
     rng = np.random.default_rng(int(cfg.get("seed", 0)))
-    chains, names, slices, ident, col, ratios = [], [], {}, {}, 0, {}
+    chains, names, slices, ident, col, ratios, skipped = [], [], {}, {}, 0, {}, {}
     for si, (stage, p) in enumerate(problems.items()):
         p.values = values
         log(f"linearizing the {stage} stage ({sum(e.n_frames for e in p.experiments)} tests)")
@@ -490,10 +491,16 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
         if pc.get("discretization_check", True):
             divs = {e.name: grid_divisions(e.type, result["divisions"], result["meta"]["bend_divisions"])
                     for e in sel}
-            bias = discretization_shift(p, fitb, cfg, divs)
-            post["cov"][:nq, :nq] += np.outer(bias, bias)
-            post["discretization_log"] = bias
-            log(f"  {stage}: grid refinement shifts the entries by up to {np.abs(bias).max():.3f} (log, extrapolated)")
+            try:
+                bias = discretization_shift(p, fitb, cfg, divs)
+            except SolveError as err:
+                # the check is a refinement of the posterior; the fit stands without it
+                bias, skipped[stage] = None, f"skipped: the refined grid does not simulate ({err})"
+                log(f"  {stage}: grid refinement check {skipped[stage]}")
+            if bias is not None:
+                post["cov"][:nq, :nq] += np.outer(bias, bias)
+                post["discretization_log"] = bias
+                log(f"  {stage}: grid refinement shifts the entries by up to {np.abs(bias).max():.3f} (log, extrapolated)")
         step = post["step"]
         big = float(np.abs(step[:nq]).max())
         # Centre: the fit (default), a converged minimum of the penalized least squares. The linearized
@@ -526,6 +533,8 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
         ident[stage] = {"entries": ent, "fisher_directions": dirs, "determined": nd, "of": nq,
                         "posterior_step_log": big, "posterior_step_sd": nsd, "centre": "linear" if linear else "fit",
                         "residual_sigma_m": {e.name: float(s) for e, s in zip(sel, sig)}}
+        if stage in skipped:
+            ident[stage]["discretization_check"] = skipped[stage]
         i = 0
         for c in p.free:
             slices[c] = slice(col + i, col + i + curves[c].n)
