@@ -202,3 +202,20 @@ def test_moment_tangent_rows_are_the_bending_tangent_and_the_penalty_is_active_o
     assert np.allclose(r2 * np.mean(np.exp(q + dq)) / k.mean() - r, J @ dq, rtol=1e-3, atol=1e-9)
     flat = np.full(5, 3e-6)                                        # constant stiffness: moment rises
     assert not np.any(p.extra(np.log(flat), False)[0])
+
+
+def test_a_refined_grid_that_does_not_simulate_skips_the_grid_term_and_says_so(fitted, monkeypatch):
+    import ddsim.wang_fit as wf
+    from ddsim.solve import SolveError
+
+    def fails(*a, **k):
+        raise SolveError("bend_warp frame 2: Newton did not converge in 200 iterations (|g| = 1.0e-02 N)")
+    monkeypatch.setattr(wf, "discretization_shift", fails)
+    tmp, _, _ = fitted
+    paths = [str(tmp / n) for n in EXPERIMENTS]
+    cfg = {"divisions": 6, "max_iter": 25, "budget": 30, "seed": 3,
+           "posterior": {"samples": 200, "discretization_check": True}}
+    run(paths, "wang", cfg, tmp / "skip.json", tmp / "skip.npz", tmp / "skip_plots")
+    ident = read_fit(tmp / "skip.json")["identifiability"]
+    assert ident["membrane"]["discretization_check"].startswith("skipped: the refined grid does not simulate")
+    assert all("discretization_log" not in e for e in ident["membrane"]["entries"].values())
