@@ -184,3 +184,20 @@ def test_a_bend_grid_has_a_vertex_row_on_the_table_edge_in_every_frame(tmp_path)
     # a regular 7-division grid (14.3 mm rows) has no row within a few mm of most of these
     plain = np.linspace(us.min(), us.max(), 8)
     assert max(np.min(np.abs(slope * plain + off + t[f, 0])) for f in range(b.n_frames)) > 3e-3
+
+
+def test_edge_lines_closer_than_a_quarter_cell_merge_into_one_grid_line():
+    """A static clip's noisy poses over a table edge must not put a sliver row per frame."""
+    from types import SimpleNamespace
+    import ddsim.cloth.experiment as ex
+    from ddsim.cloth.mesh import grid_mesh as gm
+    m = gm(0.1, 0.1, 10, 10)
+    b = SimpleNamespace(rest_uv=m.uv, triangles=m.triangles, clips=[])
+    orig = ex.edge_lines
+    try:
+        ex.edge_lines = lambda bundle: [(0, 0.0503), (0, 0.0501), (0, 0.0502), (0, 0.0801)]
+        us = np.unique(ex.fitting_mesh(b, 10).uv[:, 0])
+    finally:
+        ex.edge_lines = orig
+    assert np.any(np.isclose(us, 0.0502)) and np.any(np.isclose(us, 0.0801))
+    assert np.min(np.diff(us)) > 0.004

@@ -94,8 +94,11 @@ def fitting_mesh(bundle, divisions: int, conform_round: bool = False) -> ClothMe
             x = np.sort(ctr[:, k])
             groups = np.split(x, np.flatnonzero(np.diff(x) > 0.25 * h) + 1) if x.size else []
             req[k].extend(float(g.mean()) for g in groups)
-    for k, x in edge_lines(bundle):
-        req[k].append(x)
+    for k in (0, 1):
+        # a static clip's noisy poses put its edge line a little apart in every frame: one line
+        x = np.sort([x for a, x in edge_lines(bundle) if a == k])
+        groups = np.split(x, np.flatnonzero(np.diff(x) > 0.25 * size[k] / n[k]) + 1) if x.size else []
+        req[k].extend(float(g.mean()) for g in groups)
     lines = [conforming_lines(lo[k], hi[k], int(n[k]), req[k]) for k in (0, 1)]
     return grid_mesh(0, 0, 0, 0, us=lines[0], vs=lines[1])
 
