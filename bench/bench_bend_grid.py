@@ -23,6 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import ddsim.cloth.experiment as ex  # noqa: E402
 import ddsim.diagnose as dg  # noqa: E402
+from ddsim.diagnose.candidates import MEMBRANE  # noqa: E402
 from ddsim.diagnose.model import baseline_spec  # noqa: E402
 from ddsim.io import read_bundle  # noqa: E402
 from rig.virtual import capture  # noqa: E402
@@ -32,7 +33,7 @@ def fit_errors(bundles, divisions):
     """Per-frame RMS 3-D error (m) of the baseline fitted to the bend tests, and its bend value."""
     opts = dg.settings({"divisions": divisions})
     data, _ = dg.prepare(bundles, opts)
-    spec = baseline_spec("stvk").copy(held=("stretch_warp", "stretch_weft", "shear"))
+    spec = baseline_spec("stvk").copy(held=tuple(MEMBRANE))     # as diagnose() on bend tests alone
     spec, _, _, ev = dg.fit_baseline(data, spec, opts)
     rms = {e.name: np.sqrt(np.nanmean(np.sum(ev.per_exp[e.name] ** 2, -1), 1)) for e in data.exps}
     return rms, float(spec.resolved_values()["bend_warp"][0])

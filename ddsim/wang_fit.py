@@ -473,7 +473,7 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
     n_samples = int(pc.get("samples", 4000))
     noise = {k: max(float(b.noise.get(k, 0.0)) for b in fitb) for k in ("position_m", "force_rel", "force_offset_N")}
     rng = np.random.default_rng(int(cfg.get("seed", 0)))
-    chains, names, slices, ident, col, ratios, skipped = [], [], {}, {}, 0, {}, {}
+    chains, names, slices, ident, col, ratios = [], [], {}, {}, 0, {}
     for si, (stage, p) in enumerate(problems.items()):
         p.values = values
         log(f"linearizing the {stage} stage ({sum(e.n_frames for e in p.experiments)} tests)")
@@ -488,6 +488,7 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
         linear = pc.get("centre", "fit") == "linear"
         post = gaussian_posterior(frames, len(sel), nq, noise["force_rel"], noise["force_offset_N"],
                                   p.extra(q0, True), sig, at_step=linear)
+        skipped = None
         if pc.get("discretization_check", True):
             divs = {e.name: grid_divisions(e.type, result["divisions"], result["meta"]["bend_divisions"])
                     for e in sel}
@@ -495,8 +496,8 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
                 bias = discretization_shift(p, fitb, cfg, divs)
             except SolveError as err:
                 # the check is a refinement of the posterior; the fit stands without it
-                bias, skipped[stage] = None, f"skipped: the refined grid does not simulate ({err})"
-                log(f"  {stage}: grid refinement check {skipped[stage]}")
+                bias, skipped = None, f"skipped: the refined grid does not simulate ({err})"
+                log(f"  {stage}: grid refinement check {skipped}")
             if bias is not None:
                 post["cov"][:nq, :nq] += np.outer(bias, bias)
                 post["discretization_log"] = bias
@@ -533,8 +534,8 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
         ident[stage] = {"entries": ent, "fisher_directions": dirs, "determined": nd, "of": nq,
                         "posterior_step_log": big, "posterior_step_sd": nsd, "centre": "linear" if linear else "fit",
                         "residual_sigma_m": {e.name: float(s) for e, s in zip(sel, sig)}}
-        if stage in skipped:
-            ident[stage]["discretization_check"] = skipped[stage]
+        if skipped:
+            ident[stage]["discretization_check"] = skipped
         i = 0
         for c in p.free:
             slices[c] = slice(col + i, col + i + curves[c].n)

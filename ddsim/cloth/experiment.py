@@ -91,16 +91,19 @@ def fitting_mesh(bundle, divisions: int, conform_round: bool = False) -> ClothMe
         for k in (0, 1):
             # clips in a row (a jittered world mesh puts their centres a little apart) share one line
             h = size[k] / n[k]
-            x = np.sort(ctr[:, k])
-            groups = np.split(x, np.flatnonzero(np.diff(x) > 0.25 * h) + 1) if x.size else []
-            req[k].extend(float(g.mean()) for g in groups)
+            req[k].extend(_merged(ctr[:, k], 0.25 * h))
+    edges = edge_lines(bundle)
     for k in (0, 1):
         # a static clip's noisy poses put its edge line a little apart in every frame: one line
-        x = np.sort([x for a, x in edge_lines(bundle) if a == k])
-        groups = np.split(x, np.flatnonzero(np.diff(x) > 0.25 * size[k] / n[k]) + 1) if x.size else []
-        req[k].extend(float(g.mean()) for g in groups)
+        req[k].extend(_merged([x for a, x in edges if a == k], 0.25 * size[k] / n[k]))
     lines = [conforming_lines(lo[k], hi[k], int(n[k]), req[k]) for k in (0, 1)]
     return grid_mesh(0, 0, 0, 0, us=lines[0], vs=lines[1])
+
+
+def _merged(x, tol):
+    """The coordinates x with runs closer than tol replaced by their mean, sorted."""
+    x = np.sort(np.asarray(x, float))
+    return [float(g.mean()) for g in np.split(x, np.flatnonzero(np.diff(x) > tol) + 1)] if x.size else []
 
 
 def edge_lines(bundle):
