@@ -5,7 +5,7 @@ it into the specimen's world: block, which only rig/virtual reads, and runs the 
 Snakemake (rig -> tetrahedralize -> diagnose, two cores). The diagnosis sees the bundles and the
 tet mesh only; the truth is read here, for the location check.
 
-Small: a 3,000-element world, a ~1,500-element fit mesh, five pokes (20 mm disc) of three depths.
+Small: a 3,000-element world, a ~1,500-element fit mesh, nine pokes (a 3 x 3 grid, 20 mm disc) of three depths.
 bench/bench_diagnose_solid.py runs more seeds."""
 import json
 import os
@@ -19,19 +19,17 @@ from rig.virtual.effects import draw_effect
 from conftest import run_snakemake
 
 SEED = int(os.environ.get("DDSIM_TEST_SEED", "2012"))
-POKES = {f"poke_0{i + 1}": {"probe_diameter_m": 0.02, "site_m": s, "depths_m": [0.002, 0.004, 0.006], "role": "fit"}
-         for i, s in enumerate([[-0.025, -0.025], [0.025, -0.025], [-0.025, 0.025], [0.025, 0.025], [0.0, 0.0]])}
+# a 3 x 3 grid 30 mm apart over the middle, where the inclusion is seeded (+-30 mm): on five pokes
+# leave-one-poke-out let effect-free worlds gain 21-30% (docs/diagnose.md, "Solid specimens")
+POKES = {f"poke_0{3 * j + i + 1}": {"probe_diameter_m": 0.02, "site_m": [0.03 * (i - 1), 0.03 * (j - 1)],
+                                    "depths_m": [0.002, 0.004, 0.006], "role": "fit"} for j in range(3) for i in range(3)}
 TET = {"elements": 2500, "epsilon_rel": 5.0e-3, "tolerance_rel": 0.5}
 LOCATION_TOL_M = 0.02           # the found ball's centre from the inclusion's (the scan's grid is 10 mm)
 # cause -> reason, for a cause known to fall short (issue 5 stays open); see docs/diagnose.md,
 # "Solid specimens", Known limits
 WEAK = {
-    "heterogeneity": "leave-one-poke-out barely predicts the poke over the inclusion from the others: measured "
-                     "gain 3-19% (z 0.4-1.9) at factors 4-6, below the 15% / z 2.5 bar",
-    # fTetWild's fitting mesh differs between runs (its issue #72), and so does this verdict: on the
-    # same bundles, gains 26-45%, z 2.1-3.2 (found on three runs of four)
-    "strain_stiffening": "mesh-dependent: on the same bundles the stiffening gain is 26-45% (z 2.1-3.2) across "
-                         "fTetWild's meshes, across the 30% / z 2.5 bar",
+    "heterogeneity": "one or two pokes over the inclusion carry the held-out gain: on the 3 x 3 grid gains 25-40% "
+                     "with the ball 5-11 mm from the centre, but the paired z over frames is 2.0-2.2, below 2.5",
 }
 
 
@@ -78,6 +76,7 @@ def test_null_specimen_reports_nothing(run):
     _, _, docs = run
     d = docs["null-0"]
     assert d["kind"] == "solid" and d["result"] == "none", [(f["cause"], f["gain"]) for f in d["findings"]]
+    assert d["warnings"] == []          # nine pokes: not a design the diagnosis warns about
     assert d["heldout_error_mm"]["baseline"] > 0 and d["heldout_error_N"]["baseline"] > 0
 
 
@@ -149,11 +148,18 @@ def test_neohookean_stiffening_energy_derivatives():
 
 def test_solid_settings_baseline_and_min_gain():
     from ddsim.diagnose.solid import settings
-    assert settings({})["solid"]["baseline"] == "linear" and settings({})["min_gain"] == 0.3
+    assert settings({})["solid"]["baseline"] == "linear" and settings({})["min_gain"] == 0.15
     assert settings({"solid": {"baseline": "neo_hookean"}})["min_gain"] == 0.15
     assert settings({"min_gain": 0.2, "solid": {"baseline": "neo_hookean"}})["min_gain"] == 0.2
     with pytest.raises(ValueError, match="diagnose.solid.baseline"):
         settings({"solid": {"baseline": "stvk"}})
+
+
+def test_few_pokes_are_warned_about():
+    from ddsim.diagnose.solid import design_warnings
+    assert design_warnings(9) == [] and design_warnings(16) == []
+    (w,) = design_warnings(5)
+    assert w.startswith("5 fitting pokes") and "docs/diagnose.md" in w
 
 
 def test_hidden_stiffening_ranks_first(run):

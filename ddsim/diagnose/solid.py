@@ -42,7 +42,9 @@ DESCRIPTIONS = {
 # world's own nonlinearity; measured since: its nulls gain as much, docs/diagnose.md); 0.3 on the
 # linear one: on nulls the stiffening extension gains 10-33% (the 3,000-element world's own
 # discretization, not the fit mesh), with it hidden 26-45%
-MIN_GAIN = {"neo_hookean": 0.15, "linear": 0.3}
+BASELINES = ("linear", "neo_hookean")
+MIN_GAIN = 0.15                     # the cloth's; on five pokes nulls reach 0.21-0.30 (docs/diagnose.md)
+FEW_POKES = 9                       # fewer fitting pokes than a 3 x 3 grid: leave-one-poke-out is weak
 DEFAULTS = {"alpha": 1e-3, "min_gain": None, "z": 2.5, "max_findings": 2, "bootstrap": 400, "seed": 0,
             "solid": {"baseline": "linear", "scan_radius_m": [0.015, 0.025], "scan_spacing_m": 0.01, "max_iter": 12,
                       "cv_iter": 3, "top_balls": 2, "depth_sigma_factor": 1.0, "candidates": list(CANDIDATES)}}
@@ -57,10 +59,10 @@ def settings(cfg):
     cfg = cfg or {}
     out = {k: cfg.get(k, v) for k, v in DEFAULTS.items() if k != "solid"}
     out["solid"] = {**DEFAULTS["solid"], **(cfg.get("solid") or {})}
-    if out["solid"]["baseline"] not in MIN_GAIN:
-        raise ValueError(f"diagnose.solid.baseline: {out['solid']['baseline']!r} is not one of {', '.join(MIN_GAIN)}")
+    if out["solid"]["baseline"] not in BASELINES:
+        raise ValueError(f"diagnose.solid.baseline: {out['solid']['baseline']!r} is not one of {', '.join(BASELINES)}")
     if out["min_gain"] is None:
-        out["min_gain"] = MIN_GAIN[out["solid"]["baseline"]]
+        out["min_gain"] = MIN_GAIN
     unknown = sorted(set(out["solid"]["candidates"]) - set(CANDIDATES))
     if unknown:
         raise ValueError(f"diagnose.solid.candidates: {unknown[0]!r} is not one of {', '.join(CANDIDATES)}")
@@ -735,6 +737,15 @@ def test_candidate(data, spec, cost_cur, cur_cv, row, opts, cols_ev, balls, rng,
     return (cmp["gain"] if ok else -np.inf, cause, fitted, cost, cv, row)
 
 
+def design_warnings(n_pokes):
+    """What the poke design leaves weak: leave-one-poke-out on fewer than FEW_POKES pokes."""
+    if n_pokes >= FEW_POKES:
+        return []
+    return [f"{n_pokes} fitting pokes: with fewer than {FEW_POKES} (a 3 x 3 grid) a held-out poke has few neighbours "
+            f"to be predicted from, and effect-free data gained 21-30% on five (min_gain {MIN_GAIN:g}; "
+            "docs/diagnose.md, Solid specimens)"]
+
+
 def diagnose(bundles, cfg=None, tet_path=None):
     """The solid diagnosis of fitting bundles on the tet mesh at `tet_path`; (doc, ctx)."""
     opts = settings(cfg)
@@ -749,6 +760,9 @@ def diagnose(bundles, cfg=None, tet_path=None):
         raise ValueError(f"diagnose: leave-one-poke-out needs at least two fitting pokes, found {len(exps)}")
     data = Data(body, exps)
     model = opts["solid"]["baseline"]
+    warnings = design_warnings(len(exps))
+    for w in warnings:
+        log("warning: " + w)
     log(f"solid baseline: homogeneous {model} on {len(exps)} pokes, {len(data.frames())} frames, "
         f"{body.mesh.n_elements} elements")
     t0 = time.process_time()
@@ -784,6 +798,7 @@ def diagnose(bundles, cfg=None, tet_path=None):
         "experiments": [e.name for e in exps], "elements": int(body.mesh.n_elements),
         "folds": len(exps), "heldout_scheme": "leave one poke out", "min_gain": float(opts["min_gain"]),
         "robust": {"loss": "squares", "n_downweighted": 0, "downweighted": [], "force_repairs": []},
+        "warnings": warnings,
         "findings": [_finding_json(f) for f in findings],
         "result": "none" if not findings else [f["cause"] for f in findings],
         "rounds": rounds,
@@ -894,6 +909,7 @@ def markdown(doc, plot_paths):
          f"Result: **{doc['result'] if doc['result'] == 'none' else ', '.join(doc['result'])}**", "",
          f"Held-out error: {doc['heldout_error_mm']['baseline']:.3f} -> {doc['heldout_error_mm']['final']:.3f} mm, "
          f"{doc['heldout_error_N']['baseline']:.3f} -> {doc['heldout_error_N']['final']:.3f} N.", ""]
+    L += [f"**Warning**: {w}." for w in doc.get("warnings", [])] + ([""] if doc.get("warnings") else [])
     for f in doc["findings"]:
         L += [f"## {f['cause']}", "", f"Extension: {f['extended_model']['adds']}.", "",
               f"- gain {f['gain']:.1%} of the model error (90% interval {f['gain_ci90'][0]:.1%} to {f['gain_ci90'][1]:.1%}), "
