@@ -4,6 +4,7 @@ elements (the notes: ~20 min per example), one data-driven nonlinear static solv
 tetrahedralize stage on a rig bundle's rest surface.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/bench_tissue.py [--large] [--bundle results/pillow/measured/poke_01]
+        [--no-continuation]
     OMP_NUM_THREADS=1 .venv/bin/python bench/bench_tissue.py --coverage 20 [--world-elements 6000] [--depth-stiffening]
 
 --coverage N: N seeded virtual-rig datasets (rig.virtual.tissue: its own mesh, the foam pillow's
@@ -59,7 +60,7 @@ def setup(div):
     return body, exps
 
 
-def bench(div, fit=True):
+def bench(div, fit=True, solve_kw=None):
     body, exps = setup(div)
     n = body.mesh.n_elements
     print(f"--- {n} elements, {body.mesh.n_vertices} vertices")
@@ -89,7 +90,7 @@ def bench(div, fit=True):
             for fr_ in e.frames:
                 t = time.perf_counter()
                 lsol = linear.forward(body, e, fr_, E0, nu0)
-                sol = nl.solve_data_driven(body, e, fr_, model, lsol.active, u0=lsol.u)
+                sol = nl.solve_data_driven(body, e, fr_, model, lsol.active, u0=lsol.u, **(solve_kw or {}))
                 cold.append((time.perf_counter() - t, sol, fr_))
         ms = np.array([c[0] for c in cold]) * 1e3
         ferr = np.array([abs(c[1].force[0] - c[2].force[0]) / c[2].force[0] for c in cold])
@@ -99,7 +100,7 @@ def bench(div, fit=True):
               f"Newton iterations {[c[1].iterations for c in cold]}, converged {sum(c[1].extra['converged'] for c in cold)}"
               f"/{len(cold)}; |force - measured| / measured at the examples' own loads: median {np.median(ferr):.1%}, "
               f"max {ferr.max():.1%}")
-        seq = poke_sequence(body, exps, model, E0, nu0)
+        seq = poke_sequence(body, exps, model, E0, nu0, solve_kw=solve_kw)
         print(f"  interactive: a poke pushed 0.25 -> 6 mm in 0.25 mm steps at each of the 3 sites, each frame warm-"
               f"started from the last: median {np.median(seq[:, 0]):.0f} ms per frame, 90th percentile "
               f"{np.percentile(seq[:, 0], 90):.0f} ms, max {seq[:, 0].max():.0f} ms (Newton iterations median "
@@ -108,7 +109,7 @@ def bench(div, fit=True):
     print(f"peak memory so far: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
 
 
-def poke_sequence(body, exps, model, E0, nu0, step=0.25e-3, depth=6e-3):
+def poke_sequence(body, exps, model, E0, nu0, step=0.25e-3, depth=6e-3, solve_kw=None):
     """(frames, 3) [ms, converged, Newton iterations] of each frame of a slow poke at every experiment's site, each
     solve warm-started from the previous frame's (the interactive use of the model); the time
     includes the linear solve that gives the frame's contact set."""
@@ -124,7 +125,8 @@ def poke_sequence(body, exps, model, E0, nu0, step=0.25e-3, depth=6e-3):
                              fr0.obs, fr0.mask, dep)
             t = time.perf_counter()
             lsol = linear.forward(body, e, fr, E0, nu0)
-            sol = nl.solve_data_driven(body, e, fr, model, lsol.active, u0=lsol.u if u is None else u)
+            sol = nl.solve_data_driven(body, e, fr, model, lsol.active, u0=lsol.u if u is None else u,
+                                       **(solve_kw or {}))
             rows.append(((time.perf_counter() - t) * 1e3, sol.extra["converged"], sol.iterations))
             u = sol.u
     return np.array(rows, float)
@@ -226,13 +228,16 @@ if __name__ == "__main__":
     ap.add_argument("--no-refine", action="store_true", help="coverage: no discretization error term")
     ap.add_argument("--depth-stiffening", action="store_true",
                     help="coverage: the region model's secant-stiffening-with-depth term (E_rest = zero-depth limit)")
+    ap.add_argument("--no-continuation", action="store_true",
+                    help="data-driven solves without the fallback continuation from the constant-form interpolant")
     a = ap.parse_args()
     if a.coverage:
         bench_coverage(a.coverage, world_elements=a.world_elements, tet_elements=a.tet_elements, refine=not a.no_refine,
                        stiffening=a.depth_stiffening)
         raise SystemExit(0)
-    bench((10, 10, 3))            # 1,800 elements
+    kw = {"continuation": ()} if a.no_continuation else {}
+    bench((10, 10, 3), solve_kw=kw)            # 1,800 elements
     if a.large:
-        bench((15, 15, 6))        # 8,100 elements
+        bench((15, 15, 6), solve_kw=kw)        # 8,100 elements
     if a.bundle:
         bench_tets(a.bundle, [1805, 8261] if a.large else [1805], a.epsilon_rel)

@@ -246,3 +246,68 @@ def test_contact_plate_holds_the_base_and_sliding_pins_it():
     A, _ = red.reduce(K)
     w = np.linalg.eigvalsh(A.toarray())
     assert w[0] > 1e-8 * w[-1]                                    # no rigid mode left
+
+
+def test_rbf_constant_form_and_blend_interpolate_the_same_samples():
+    rng = np.random.default_rng(8)
+    eps = rng.normal(0, 0.05, (5, 4, 6))
+    vals = rng.normal(0, 1, (5, 4, 2))
+    bare = rbf.fit_rbf(eps, vals, merge_radius=0.0)
+    const = rbf.constant_form(bare)
+    ref = rbf.fit_rbf(eps, vals, merge_radius=0.0, polynomial="constant")
+    assert np.allclose(const.weights, ref.weights) and np.allclose(const.const, ref.const)
+    assert rbf.constant_form(bare) is const and rbf.constant_form(ref) is ref      # built once, kept
+    for t in (0.0, 0.4, 1.0):
+        m = rbf.blend(const, bare, t)
+        assert np.allclose(rbf.evaluate(m, eps[2]), vals[2], atol=1e-9)
+    x = eps[0] * 3
+    assert np.allclose(rbf.evaluate(rbf.blend(const, bare, 1.0), x), rbf.evaluate(bare, x))
+    assert np.allclose(rbf.evaluate(rbf.blend(const, bare, 0.0), x), rbf.evaluate(const, x))
+
+
+def test_data_driven_continuation_converges_where_newton_stalls():
+    """A bench-like stiffening box (bench/bench_tissue.py's setup at 882 elements, the examples
+    LM-fitted from a fixed reference): the bare interpolant's Newton and load bisection stall on
+    the 3 mm poke at the centre (a fold); the continuation from the constant form of the same
+    samples reaches an equilibrium of the bare form (a found case: the stall is sensitive to the
+    fits' details)."""
+    from ddsim.io.bundle import Support
+    from ddsim.tissue import linear, models, nonlinear as nl, scene
+    X, T = fem.box_mesh((0.12, 0.12, 0.06), (7, 7, 3))
+    body = scene.body(X, T)
+    g = np.linspace(0.01, 0.11, 8)
+    mr = np.array([[x, y, 0.06] for x in g for y in g])
+    base = bc.support_rows(X, [Support("plane", np.zeros(3), np.array([0, 0, 1.0]), mode="fixed")], 1e-6)
+    cent = X[body.mesh.tets].mean(1)
+    E = np.where(np.linalg.norm(cent - [0.06, 0.06, 0.04], axis=1) < 0.025, 1e5, 2e4)
+    rng = np.random.default_rng(0)
+
+    def frame(c, d, obs=None):
+        disc = bc.Disc(np.array([*c, 0.06 - d]), np.array([0, 0, -1.0]), 0.015)
+        return scene.Frame(0, [disc], [disc.candidates(X, body.normals, body.boundary)], np.zeros(1),
+                           mr.copy() if obs is None else obs, np.ones(len(mr), bool), d)
+    exps = []
+    for i, c in enumerate([(0.06, 0.06), (0.045, 0.07), (0.075, 0.05)]):
+        e = scene.Experiment(f"poke{i}", "fit", "probe", [frame(c, 3e-3), frame(c, 6e-3)],
+                             scene.embed(body.mesh, mr), mr, base, 3e-4, 0.01, 0.01)
+        for fr in e.frames:
+            s = linear.forward(body, e, fr, E * (1 + 40 * fr.depth), 0.4)
+            fr.obs = e.predict(s.u) + rng.normal(0, 3e-4, mr.shape)
+            fr.force = s.force * (1 + 0.01 * rng.normal())
+        exps.append(e)
+    n = body.mesh.n_elements
+    q_ref = linear.q_of(3e4, 0.4, n)
+    fits = models.fit_examples(body, [(e, [fr]) for e in exps for fr in e.frames], q_ref, 1.0, 10.0, progress=False)
+    model = models.build_rbf(models.example_strains(body, fits), [r.q for r in fits], n, 2e-3)
+    e = exps[0]
+    fr = frame((0.06, 0.06), 3e-3, e.frames[0].obs)
+    lsol = linear.forward(body, e, fr, *linear.params(q_ref, n))
+    plain = nl.solve_data_driven(body, e, fr, model, lsol.active, u0=lsol.u, continuation=())
+    assert not plain.extra["converged"]
+    sol = nl.solve_data_driven(body, e, fr, model, lsol.active, u0=lsol.u)
+    assert sol.extra["converged"] and sol.extra["continuation"]
+    assert sol.extra["residual_N"] < 1e-3 * sol.force[0]
+    # an equilibrium of the bare form itself: Newton from it stops at once
+    again = nl.solve_data_driven(body, e, fr, model, lsol.active, u0=sol.u, continuation=())
+    assert again.extra["converged"] and again.iterations <= 3
+    assert np.abs(again.u - sol.u).max() <= 1e-3 * np.abs(sol.u).max()

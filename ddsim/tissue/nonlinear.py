@@ -6,7 +6,8 @@ The data-driven model's parameters are secant ones: each example was fitted as x
 from rest, so a state u is in equilibrium when K(p(eps(u))) u = F with p(eps) the strain-space
 interpolant; at the examples' own strains this reproduces them. It is solved by Newton with the
 exact (non-symmetric) tangent, which includes the RBF's strain derivatives, and a line search on
-the residual.
+the residual; where that and load bisection stall (the bare interpolant folds), by continuation
+from the constant-form interpolant of the same samples.
 """
 from __future__ import annotations
 
@@ -60,7 +61,8 @@ class DataDrivenState:
         n = mesh.n_elements
         self.mesh, self.model, self.u = mesh, model, np.asarray(u, float).ravel()
         self.eps = mesh.strain(self.u)
-        q = rbf.evaluate(model, self.eps)                                   # (n, 2)
+        self._dist = rbf.distances(model, self.eps)          # kept for the gradient if a tangent is asked for
+        q = rbf.evaluate(model, self.eps, self._dist)                       # (n, 2)
         self.E, self.nu = params(q.T.ravel(), n)
         # f = sum_e K_e u_e element by element: the line search's trial states need f alone, so the
         # global K (and the RBF's strain gradient) wait until a tangent is asked for
@@ -82,7 +84,7 @@ class DataDrivenState:
         """(vE, vN, gE, gN): dK_e u_e / dp_e and dp_e / du_e per element (only when a tangent is needed:
         the line search's trial states need the forces alone)."""
         if self._parts is None:
-            _, dq = rbf.evaluate_gradient(self.model, self.eps)              # (n, 2, 6)
+            _, dq = rbf.evaluate_gradient(self.model, self.eps, self._dist)  # (n, 2, 6)
             Bf = _feature_matrix(self.mesh)
             vE, vN = parameter_vectors_of(self._KGu, self._KHu, self.E, self.nu)
             self._parts = (vE, vN, np.einsum("nj,njk->nk", dq[:, 0], Bf), np.einsum("nj,njk->nk", dq[:, 1], Bf))
@@ -103,6 +105,29 @@ class DataDrivenState:
         return T
 
 
+def _tangent_solve(T, r, red):
+    """(R_f^T T R_f)^-1 r by SuperLU with diagonal pivots (partial pivoting if that gives no finite
+    answer). The fill-reducing ordering depends on the reduced pattern only, so the first
+    factorization's is kept on the reduction as a column permutation of R_f: the reduced matrix
+    then comes out ordered (no ordering, no permuting per iteration)."""
+    if getattr(red, "order", None) is None:
+        A = (red.RfT @ T @ red.Rf).tocsc()
+        lu = factorize(A)
+        red.order = np.argsort(lu.perm_c)
+        red.RfP = red.Rf[:, red.order].tocsr()
+        red.RfPT = red.RfP.T.tocsr()
+        x = lu.solve(r)
+        return x if np.all(np.isfinite(x)) else spla.splu(A).solve(r)
+    A = (red.RfPT @ T @ red.RfP).tocsc()
+    lu = spla.splu(A, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    z = lu.solve(r[red.order])
+    if not np.all(np.isfinite(z)):
+        z = spla.splu(A).solve(r[red.order])
+    x = np.empty_like(r)
+    x[red.order] = z
+    return x
+
+
 def _newton_increment(mesh, model, red, u, tol, max_iter, max_halvings, stats):
     """Newton on one load level (the rows of `red`) from u, backtracking on the residual norm.
     Returns (u, state, converged)."""
@@ -113,11 +138,8 @@ def _newton_increment(mesh, model, red, u, tol, max_iter, max_halvings, stats):
     r = RfT @ st.f
     for _ in range(max_iter):
         stats["iterations"] += 1
-        A = (RfT @ st.tangent_matrix() @ Rf).tocsc()
         try:        # not symmetric, but its pivots are those of a stiffness
-            dy = -factorize(A).solve(r)
-            if not np.all(np.isfinite(dy)):
-                dy = -spla.splu(A).solve(r)
+            dy = -_tangent_solve(st.tangent_matrix(), r, red)
         except RuntimeError:
             return u, st, False
         step_rel = float(np.abs(Rf @ dy).max()) / max(float(np.abs(u).max()), 1e-12)
@@ -141,8 +163,68 @@ def _newton_increment(mesh, model, red, u, tol, max_iter, max_halvings, stats):
     return u, st, False
 
 
+def _load_bisection(mesh, model, red_at, tol, max_iter, max_halvings, min_increment, budget, stats, dlam):
+    """Incremental loading from rest in increments `dlam`: a stalled increment is halved (down to
+    `min_increment`) and retried from the last converged level, a converged one lets the next
+    grow. Returns (u, state, converged) of the last increment tried."""
+    lam = 0.0
+    u_ok = np.zeros(3 * mesh.n_vertices)
+    u, st = u_ok, None
+    while lam < 1.0 and stats["iterations"] < budget:
+        target = min(1.0, lam + dlam)
+        u, st, ok = _newton_increment(mesh, model, red_at(target), u_ok, tol, max_iter, max_halvings, stats)
+        if ok:
+            lam, u_ok = target, u
+            dlam = min(2 * dlam, 1.0)
+        else:
+            stats["cutbacks"] += 1
+            # half of the increment that failed: after a doubled dlam overshot the full load, halving
+            # dlam itself would retry the very same target
+            dlam = 0.5 * (target - lam)
+            if dlam < min_increment:
+                break
+    return u, st, lam >= 1.0
+
+
+def _solve_form(mesh, model, red_at, u0, n_steps, tol, max_iter, max_halvings, min_increment, budget, stats):
+    """One interpolant's equilibrium: Newton on the whole load from u0 (when given), else or when it
+    stalls the load bisection. Returns (u, state, converged); u is the full-load Newton's last
+    iterate when neither converged (its residual only went down from u0)."""
+    converged, u_full = False, None
+    if u0 is not None:
+        u, st, converged = _newton_increment(mesh, model, red_at(1.0), u0, tol, max_iter, max_halvings, stats)
+        u_full = u
+    if not converged:
+        dlam = 1.0 / max(1, n_steps if u0 is None else 2)
+        u, st, converged = _load_bisection(mesh, model, red_at, tol, max_iter, max_halvings, min_increment, budget,
+                                           stats, dlam)
+        if not converged and u_full is not None:
+            u, st = u_full, None
+    return u, st, converged
+
+
+def _continuation(mesh, model, red_at, u0, n_steps, tol, max_iter, max_halvings, min_increment, stats,
+                  levels, level_budget):
+    """Equilibrium of `model` reached through the interpolants blend(constant form, model, t) at
+    t = levels: each level solved (`_solve_form`, at most `level_budget` iterations) from the last
+    level's state, converged or not, so that a fold of the branch in t is jumped over. The
+    constant form has no fold below the samples and each level interpolates the same samples, so
+    the states of neighbouring levels are near. Returns (u, state, converged) of the last level."""
+    const = rbf.constant_form(model)
+    u, st, ok = u0, None, False
+    for t in levels:
+        m = model if t >= 1.0 else rbf.blend(const, model, t)
+        u, st, ok = _solve_form(mesh, m, red_at, u, n_steps, tol, max_iter, max_halvings, min_increment,
+                                stats["iterations"] + level_budget, stats)
+    return u, st, ok
+
+
+CONTINUATION_LEVELS = tuple(np.linspace(0.0, 1.0, 11))
+
+
 def solve_data_driven(body, exp, fr, model: rbf.RBFModel, active, n_steps=1, max_iter=25, tol=1e-3,
-                      u0=None, max_halvings=6, min_increment=1 / 64, budget=200):
+                      u0=None, max_halvings=6, min_increment=1 / 64, budget=200,
+                      continuation=CONTINUATION_LEVELS, level_budget=60):
     """Equilibrium K(p(eps(u))) u = F of the data-driven model (notes ch. 4) under the disc's
     prescribed displacement, by Newton on the reduced coordinates with the exact tangent (the RBF's
     strain derivatives) and a backtracking line search on the residual norm. Incremental loading:
@@ -151,12 +233,15 @@ def solve_data_driven(body, exp, fr, model: rbf.RBFModel, active, n_steps=1, max
     `min_increment` of the load) and retried from the last converged level, a converged one lets
     the next grow again. The interpolant is only piecewise smooth (kinks at the samples and where
     the clip to the samples' range starts) and a secant law can fold, hence the line search and
-    the bisection. Converged when the full Newton step is below `tol` times the largest
-    displacement; otherwise the last full-load iterate (of the attempt from `u0`, else of the
-    last increment tried) is returned with `converged` False."""
+    the bisection. If both stall and the model is the bare form, the solve is repeated along
+    `continuation`, from the constant-form interpolant of the same samples (t = 0) to the model
+    (t = 1), each level from the last (`_continuation`; () turns it off). Converged when the full
+    Newton step of the model itself is below `tol` times the largest displacement; otherwise the
+    first full-load Newton's last iterate (of the attempt from `u0`, else of the last increment
+    tried) is returned with `converged` False."""
     mesh = body.mesh
     V = mesh.n_vertices
-    stats = {"iterations": 0, "halvings": 0, "last_step_rel": 0.0, "cutbacks": 0}
+    stats = {"iterations": 0, "halvings": 0, "last_step_rel": 0.0, "cutbacks": 0, "continuation": False}
     reds = {}
 
     def red_at(lam):
@@ -166,33 +251,19 @@ def solve_data_driven(body, exp, fr, model: rbf.RBFModel, active, n_steps=1, max
             reds[lam] = red
         return reds[lam]
 
-    converged = False
-    st = None
-    u_full = None
-    if u0 is not None:
-        u, st, converged = _newton_increment(mesh, model, red_at(1.0), np.asarray(u0, float).ravel(), tol,
-                                             max_iter, max_halvings, stats)
-        u_full = u
-    if not converged:
-        lam, dlam = 0.0, 1.0 / max(1, n_steps if u0 is None else 2)
-        u_ok = np.zeros(3 * V)
-        while lam < 1.0 and stats["iterations"] < budget:
-            target = min(1.0, lam + dlam)
-            u, st, ok = _newton_increment(mesh, model, red_at(target), u_ok, tol, max_iter, max_halvings, stats)
-            if ok:
-                lam, u_ok = target, u
-                dlam = min(2 * dlam, 1.0)
-            else:
-                stats["cutbacks"] += 1
-                dlam *= 0.5
-                if dlam < min_increment:
-                    break
-        converged = lam >= 1.0
-        if not converged:
-            # the full-load Newton's last iterate (its residual only went down from the linear start),
-            # not a state at part of the load
-            u = u_full if u_full is not None else u
-            st = DataDrivenState(mesh, model, u)
+    u0 = None if u0 is None else np.asarray(u0, float).ravel()
+    args = (tol, max_iter, max_halvings, min_increment)
+    u, st, converged = _solve_form(mesh, model, red_at, u0, n_steps, *args, budget, stats)
+    if not converged and len(continuation) and model.const is None and rbf.constant_form(model) is not None:
+        last_step = stats["last_step_rel"]
+        uc, stc, converged = _continuation(mesh, model, red_at, u0, n_steps, *args, stats, continuation, level_budget)
+        stats["continuation"] = True
+        if converged:
+            u, st = uc, stc
+        else:       # the iterate returned is the first attempt's: so is its last step
+            stats["last_step_rel"] = last_step
+    if st is None or not converged:
+        st = DataDrivenState(mesh, model, u)
     red = red_at(1.0) if converged else None
     residual = float(np.linalg.norm(red.RfT @ st.f)) if red is not None else float("nan")
     return Solution(u.reshape(-1, 3), contact_force(st.f, fr, active), stats["iterations"],

@@ -13,6 +13,8 @@ Two practical guards, both documented in docs/tissue.md: samples of one element 
 `merge_radius` in strain are averaged into one (examples that barely strain an element all sit
 near eps = 0, and near-duplicate centres make Phi singular), and evaluations are clipped to the
 range of the element's sample values (phi = r extrapolates linearly without bound).
+`constant_form` and `blend` give the nonlinear solve a path from the constant form (no fold) to
+the bare one through interpolants of the same samples (ddsim/tissue/nonlinear.py).
 """
 from __future__ import annotations
 
@@ -29,6 +31,7 @@ class RBFModel:
     lo: np.ndarray          # (n, k) clip range
     hi: np.ndarray          # (n, k)
     const: np.ndarray | None = None     # (n, k) the constant term (None: polynomial "none")
+    values: np.ndarray | None = None    # (n, M, k) the (merged) sample values, for `constant_form`
 
     @property
     def n_samples(self):
@@ -74,6 +77,12 @@ def fit_rbf(eps, values, merge_radius=1e-3, polynomial="none"):
         ce, cv = _merge(eps[:, e], values[:, e], merge_radius)
         m = len(ce)
         C[e, :m], P[e, :m], valid[e, :m] = ce, cv, True
+    return _solve(C, P, valid, polynomial)
+
+
+def _solve(C, P, valid, polynomial):
+    """The RBFModel of merged, padded samples C (n, M, 6), P (n, M, k) in either form."""
+    n, M, k = P.shape
     R = np.linalg.norm(C[:, :, None] - C[:, None], axis=-1)          # phi(r) = r
     both = valid[:, :, None] & valid[:, None, :]
     Phi = np.where(both, R, 0.0) + np.where(~valid, 1.0, 0.0)[:, :, None] * np.eye(M)[None]
@@ -83,29 +92,55 @@ def fit_rbf(eps, values, merge_radius=1e-3, polynomial="none"):
     if polynomial == "none":
         # one sample: phi(0) = 0 makes the 1 x 1 system singular; the clip range [p, p] gives the constant
         Phi[valid.sum(1) == 1, 0, 0] = 1.0
-        return RBFModel(C, np.linalg.solve(Phi, rhs), valid, lo, hi)
+        return RBFModel(C, np.linalg.solve(Phi, rhs), valid, lo, hi, values=P)
     A = np.zeros((n, M + 1, M + 1))
     A[:, :M, :M] = Phi
     A[:, :M, M] = A[:, M, :M] = valid            # padding rows keep w = 0 out of the constraint
     sol = np.linalg.solve(A, np.concatenate([rhs, np.zeros((n, 1, k))], axis=1))
-    return RBFModel(C, sol[:, :M], valid, lo, hi, sol[:, M])
+    return RBFModel(C, sol[:, :M], valid, lo, hi, sol[:, M], values=P)
 
 
-def evaluate(model: RBFModel, eps):
+def constant_form(model: RBFModel):
+    """The constant-term interpolant of the same samples (the model itself if it has one; None
+    without stored sample values), solved once per model and kept on it."""
+    if model.const is not None:
+        return model
+    if model.values is None:
+        return None
+    if getattr(model, "_constant_form", None) is None:
+        model._constant_form = _solve(model.centres, model.values, model.valid, "constant")
+    return model._constant_form
+
+
+def blend(a: RBFModel, b: RBFModel, t):
+    """(1 - t) a + t b of two interpolants of the same samples (same centres): exact at the samples
+    for every t, the path of the solver's continuation from one form to the other."""
+    ca = a.const if a.const is not None else 0.0
+    cb = b.const if b.const is not None else 0.0
+    const = (1 - t) * ca + t * cb if (a.const is not None or b.const is not None) else None
+    return RBFModel(a.centres, (1 - t) * a.weights + t * b.weights, a.valid, a.lo, a.hi, const, a.values)
+
+
+def distances(model: RBFModel, eps):
+    """(eps - eps_i (n, M, 6), ||eps - eps_i|| (n, M)): what `evaluate` and `evaluate_gradient` share."""
+    d = np.asarray(eps)[:, None, :] - model.centres
+    return d, np.linalg.norm(d, axis=-1)
+
+
+def evaluate(model: RBFModel, eps, dist=None):
     """p(eps) = sum_i w_i phi(||eps - eps_i||) + c per element (notes ch. 4), clipped to the samples' range; eps (n, 6)."""
-    r = np.linalg.norm(np.asarray(eps)[:, None, :] - model.centres, axis=-1)   # (n, M)
-    r = np.where(model.valid, r, 0.0)
+    r = np.where(model.valid, (dist or distances(model, eps))[1], 0.0)     # (n, M)
     p = np.einsum("nm,nmk->nk", r, model.weights)
     if model.const is not None:
         p = p + model.const
     return np.clip(p, model.lo, model.hi)
 
 
-def evaluate_gradient(model: RBFModel, eps):
+def evaluate_gradient(model: RBFModel, eps, dist=None):
     """p(eps) (n, k) and dp/deps (n, k, 6): sum_i w_i (eps - eps_i) / ||eps - eps_i|| (zero where
-    the value is clipped, and the kink at a centre contributes nothing: a subgradient)."""
-    d = np.asarray(eps)[:, None, :] - model.centres                     # (n, M, 6)
-    r = np.linalg.norm(d, axis=-1)
+    the value is clipped, and the kink at a centre contributes nothing: a subgradient); `dist`
+    the state's `distances` when already known."""
+    d, r = dist or distances(model, eps)                                 # (n, M, 6), (n, M)
     live = model.valid & (r > 1e-14)
     r = np.where(model.valid, r, 0.0)
     p = np.einsum("nm,nmk->nk", r, model.weights)
