@@ -266,41 +266,22 @@ def test_rbf_constant_form_and_blend_interpolate_the_same_samples():
 
 
 def test_data_driven_continuation_converges_where_newton_stalls():
-    """A bench-like stiffening box (bench/bench_tissue.py's setup at 882 elements, the examples
-    LM-fitted from a fixed reference): the bare interpolant's Newton and load bisection stall on
-    the 3 mm poke at the centre (a fold); the continuation from the constant form of the same
-    samples reaches an equilibrium of the bare form (a found case: the stall is sensitive to the
-    fits' details)."""
-    from ddsim.io.bundle import Support
-    from ddsim.tissue import linear, models, nonlinear as nl, scene
-    X, T = fem.box_mesh((0.12, 0.12, 0.06), (7, 7, 3))
-    body = scene.body(X, T)
-    g = np.linspace(0.01, 0.11, 8)
-    mr = np.array([[x, y, 0.06] for x in g for y in g])
-    base = bc.support_rows(X, [Support("plane", np.zeros(3), np.array([0, 0, 1.0]), mode="fixed")], 1e-6)
-    cent = X[body.mesh.tets].mean(1)
-    E = np.where(np.linalg.norm(cent - [0.06, 0.06, 0.04], axis=1) < 0.025, 1e5, 2e4)
-    rng = np.random.default_rng(0)
-
-    def frame(c, d, obs=None):
-        disc = bc.Disc(np.array([*c, 0.06 - d]), np.array([0, 0, -1.0]), 0.015)
-        return scene.Frame(0, [disc], [disc.candidates(X, body.normals, body.boundary)], np.zeros(1),
-                           mr.copy() if obs is None else obs, np.ones(len(mr), bool), d)
-    exps = []
-    for i, c in enumerate([(0.06, 0.06), (0.045, 0.07), (0.075, 0.05)]):
-        e = scene.Experiment(f"poke{i}", "fit", "probe", [frame(c, 3e-3), frame(c, 6e-3)],
-                             scene.embed(body.mesh, mr), mr, base, 3e-4, 0.01, 0.01)
-        for fr in e.frames:
-            s = linear.forward(body, e, fr, E * (1 + 40 * fr.depth), 0.4)
-            fr.obs = e.predict(s.u) + rng.normal(0, 3e-4, mr.shape)
-            fr.force = s.force * (1 + 0.01 * rng.normal())
-        exps.append(e)
+    """bench/bench_tissue.py's stiffening box at 882 elements, the examples LM-fitted from a fixed
+    reference: the bare interpolant's Newton and load bisection stall on the 3 mm poke at the
+    centre (a fold); the continuation from the constant form of the same samples reaches an
+    equilibrium of the bare form (a found case: the stall is sensitive to the fits' details)."""
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+    from bench_tissue import setup
+    from ddsim.tissue import linear, models, nonlinear as nl
+    body, exps = setup((7, 7, 3))
     n = body.mesh.n_elements
     q_ref = linear.q_of(3e4, 0.4, n)
     fits = models.fit_examples(body, [(e, [fr]) for e in exps for fr in e.frames], q_ref, 1.0, 10.0, progress=False)
     model = models.build_rbf(models.example_strains(body, fits), [r.q for r in fits], n, 2e-3)
     e = exps[0]
-    fr = frame((0.06, 0.06), 3e-3, e.frames[0].obs)
+    fr = e.frames[0]
     lsol = linear.forward(body, e, fr, *linear.params(q_ref, n))
     plain = nl.solve_data_driven(body, e, fr, model, lsol.active, u0=lsol.u, continuation=())
     assert not plain.extra["converged"]
