@@ -28,8 +28,9 @@ LOCATION_TOL_M = 0.02           # the found ball's centre from the inclusion's (
 # cause -> reason, for a cause known to fall short (issue 5 stays open); see docs/diagnose.md,
 # "Solid specimens", Known limits
 WEAK = {
-    "heterogeneity": "one or two pokes over the inclusion carry the held-out gain: on the 3 x 3 grid gains 25-40% "
-                     "with the ball 5-11 mm from the centre, but the paired z over frames is 2.0-2.2, below 2.5",
+    "heterogeneity": "one or two pokes over the inclusion carry the held-out gain: on the 3 x 3 grid gains 23-47% "
+                     "with the ball 5-19 mm from the centre, but the paired z over frames is 2.0-2.55 (named on 2 of "
+                     "6 datasets)",
 }
 
 
