@@ -57,7 +57,7 @@ def main():
     p.add_argument("--world-elements", type=int, default=None, help="the world's elements (default the test's 3,000)")
     p.add_argument("--fit-elements", type=int, default=None, help="tetrahedralize.elements (default the test's 2,500)")
     p.add_argument("--min-gain", type=float, default=None, help="diagnose.min_gain (default the solid one)")
-    p.add_argument("--grid", type=int, default=None, help="n: an n x n grid of pokes instead of the test's five")
+    p.add_argument("--grid", type=int, default=None, help="n: an n x n grid of 20 mm pokes instead of the test's 3 x 3 at 30 mm")
     p.add_argument("--spacing", type=float, default=0.03, help="the grid's spacing, m")
     p.add_argument("--depths", type=float, nargs="+", default=[0.002, 0.004, 0.006], help="the grid pokes' depths, m")
     p.add_argument("--causes", nargs="+", default=["null", "heterogeneity", "strain_stiffening"])

@@ -38,12 +38,11 @@ DESCRIPTIONS = {
     "strain_stiffening": "E_e = E (1 + a |eps_e|^2) from each element's current linear strain (secant law), a >= 0 free",
     "force_sensor_offset": "a constant bias b (N) added to the simulated probe force",
 }
-# min_gain: the stage default 0.15 on the Neo-Hookean baseline (built to cover the effect-free
-# world's own nonlinearity; measured since: its nulls gain as much, docs/diagnose.md); 0.3 on the
-# linear one: on nulls the stiffening extension gains 10-33% (the 3,000-element world's own
-# discretization, not the fit mesh), with it hidden 26-45%
+# min_gain: the cloth's 0.15 on either baseline, for nine pokes or more (effect-free worlds gain
+# 3-8% on a 3 x 3 grid, hidden stiffening 19-34%); on five pokes the nulls' stiffening gained
+# 21-30% and the bar was 0.3 (docs/diagnose.md, "Poke design and thresholds")
 BASELINES = ("linear", "neo_hookean")
-MIN_GAIN = 0.15                     # the cloth's; on five pokes nulls reach 0.21-0.30 (docs/diagnose.md)
+MIN_GAIN = 0.15
 FEW_POKES = 9                       # fewer fitting pokes than a 3 x 3 grid: leave-one-poke-out is weak
 DEFAULTS = {"alpha": 1e-3, "min_gain": None, "z": 2.5, "max_findings": 2, "bootstrap": 400, "seed": 0,
             "solid": {"baseline": "linear", "scan_radius_m": [0.015, 0.025], "scan_spacing_m": 0.01, "max_iter": 12,
