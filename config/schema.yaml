@@ -128,9 +128,18 @@ $defs:
         type: object
         additionalProperties: false
         properties:
-          model: {enum: [stvk, soft_constraints, spring], default: stvk}
-          isotropic: {description: one stretch curve for warp and weft, type: boolean, default: true}
-          bending_isotropic: {description: one bending curve for warp and weft, type: boolean, default: true}
+          model: {description: "a Miguel et al. model, or wang (the tables of Wang et al. 2011)", enum: [stvk, soft_constraints, spring, wang], default: stvk}
+          isotropic: {description: one stretch curve for warp and weft (not for wang), type: boolean, default: true}
+          bending_isotropic: {description: one bending curve for warp and weft (not for wang), type: boolean, default: true}
+          table:
+            description: "the wang baseline's grids (docs/diagnose.md, 'The Wang tables as the baseline')"
+            type: object
+            additionalProperties: false
+            properties:
+              angles_deg: {description: "angle nodes of the membrane tables: [0] or 0 ... 90", type: array, items: {type: number, minimum: 0, maximum: 90}, minItems: 1}
+              strain: {description: "Green strain nodes eps_max, the first 0", type: array, items: {type: number, minimum: 0}, minItems: 1}
+              bend_angles_deg: {description: "fold-line angles of the bending curves", type: array, items: {type: number, minimum: 0, maximum: 90}, minItems: 1}
+              kappa: {description: "curvature knots of the bending curves (1/m)", type: array, items: {type: number, minimum: 0}, minItems: 1}
       divisions: {description: fitting grid divisions per side, type: integer, minimum: 3}
       frames_per_experiment: {description: 0 = all frames, type: integer, minimum: 0}
       folds: {description: cross-validation blocks of frames per experiment, type: integer, minimum: 2}
@@ -149,7 +158,7 @@ $defs:
         type: object
         additionalProperties: false
         properties:
-          baseline: {description: "the homogeneous baseline material (linear: min_gain defaults to 0.3; neo_hookean: 0.15, measured not to hold the nulls yet, docs/diagnose.md)", enum: [linear, neo_hookean], default: linear}
+          baseline: {description: "the homogeneous baseline material (min_gain 0.15 on both, docs/diagnose.md)", enum: [linear, neo_hookean], default: linear}
           depth_sigma_factor: {description: "sd of the marginalized per-frame disc depth offset, in units of the markers' position noise (0 = none)", type: number, minimum: 0}
           scan_radius_m: {type: array, items: {type: number, exclusiveMinimum: 0}, minItems: 1}
           scan_spacing_m: {type: number, exclusiveMinimum: 0}

@@ -44,8 +44,8 @@ ONLY = [c for c in os.environ.get("DDSIM_TEST_ONLY", "").split(",") if c]
 RUN = [c for c in CAUSES if not ONLY or c in ONLY]
 
 
-def world(seed, effects, glitches=()):
-    return {"truth": {"synthetic": "stvk_isotropic"}, "divisions": 10, "seed": int(seed),
+def world(seed, effects, glitches=(), truth=None):
+    return {"truth": truth or {"synthetic": "stvk_isotropic"}, "divisions": 10, "seed": int(seed),
             "noise": {"position_m": 3.0e-4, "force_rel": 0.01, "force_offset_N": 0.005},
             "protocol": {"max_force_N": 1.5, "cycles": 2, "frames_per_ramp": 3, "hold_frames": 2,
                          "rate_factors": [1, 3]},
@@ -71,6 +71,12 @@ def specimens():
         out["two-effects"] = ({"kind": "cloth", "world": world(300, two), "experiments": MEMBRANE, "diagnose": {}}, two)
         out["null-glitches"] = ({"kind": "cloth", "world": world(400, [], glitchy), "experiments": MEMBRANE,
                                  "diagnose": {}}, [])
+        # the Wang tables as the baseline, on a measured anisotropic table (warp and weft differ)
+        # with hidden hysteresis: the tables cover the anisotropy, the friction is named
+        hyst = [draw_effect("hysteresis", int(rng.integers(1 << 30)))]
+        out["wang-hysteresis"] = ({"kind": "cloth", "world": world(500, hyst, truth={"table": "11oz-black-denim"}),
+                                   "experiments": MEMBRANE,
+                                   "diagnose": {"baseline": {"model": "wang"}, "max_findings": 1}}, hyst)
     return out, base
 
 
@@ -140,6 +146,22 @@ def test_two_effects_are_both_found(run):
         pytest.skip("DDSIM_TEST_ONLY names other causes: this specimen is not in the run (a developer option; CI runs all)")
     found = {f["cause"] for f in docs["two-effects"]["findings"]}
     assert {"anisotropy", "hysteresis"} <= found, found
+
+
+@pytest.mark.slow
+def test_the_wang_tables_as_baseline_name_the_hidden_friction(run):
+    """The Wang et al. 2011 tables as the baseline (issue 4): they cover the denim's anisotropy, and
+    the extension they lack, friction, is named first with a held-out gain of 30% or more."""
+    _, specs, docs = run
+    if "wang-hysteresis" not in docs:
+        pytest.skip("DDSIM_TEST_ONLY names other causes: this specimen is not in the run (a developer option; CI runs all)")
+    d = docs["wang-hysteresis"]
+    assert d["baseline"]["model"] == "wang"
+    assert {"anisotropy", "strain_stiffening", "poisson_coupling"} <= set(d["baseline"]["covers"])
+    assert d["findings"] and d["findings"][0]["cause"] == "hysteresis", d["result"]
+    assert d["findings"][0]["gain"] >= 0.3
+    assert d["final_model"]["parameters"]["friction"] > 0
+    assert "C_uu" in d["final_model"]["parameters"]["curves"]
 
 
 @pytest.mark.slow

@@ -13,9 +13,17 @@ from ddsim.io.bundle_io import FormatError
 from ddsim.io.diagnosis import read_diagnosis, write_diagnosis
 
 
-def _model():
+def _model(base="stvk"):
     mesh = grid_mesh(0.05, 0.05, 5, 5)
+    if base == "wang":                    # the diagnosis' table baseline, on its own grid
+        spec = baseline_spec("wang")
+        return build_model("wang", mesh, 0.0, spec.curves, spec.values)
     return build_model("stvk", mesh, 0.0)
+
+
+# the effect terms on each baseline family (no coupling term on the tables: C_uv is one of them)
+TERMS = [("stvk", t) for t in ("friction", "viscosity", "poisson", "patch")] + \
+        [("wang", t) for t in ("friction", "viscosity", "patch")]
 
 
 def _x(model, rng, amp=2e-3):
@@ -28,11 +36,11 @@ def _prev(ext, x):
     return ext.strain_snapshot(x)
 
 
-@pytest.mark.parametrize("term", ["friction", "viscosity", "poisson", "patch"])
-def test_extended_energy_gradient_and_hessian_match_finite_differences(term):
+@pytest.mark.parametrize("base,term", TERMS)
+def test_extended_energy_gradient_and_hessian_match_finite_differences(base, term):
     rng = np.random.default_rng(1)
-    m = _model()
-    spec = baseline_spec("stvk")
+    m = _model(base)
+    spec = baseline_spec(base)
     kw = {"friction": {"friction": 3.0}, "viscosity": {"viscosity": 50.0}, "poisson": {"poisson": 40.0},
           "patch": {"patch": {"amp": 1.5, "center": np.array([0.02, 0.03]), "radius": 0.015}}}[term]
     spec = spec.copy(**kw)
@@ -49,19 +57,19 @@ def test_extended_energy_gradient_and_hessian_match_finite_differences(term):
     assert np.linalg.norm(fd - H @ d.ravel()) <= 1e-5 * max(1.0, np.linalg.norm(fd))
 
 
-@pytest.mark.parametrize("term", ["friction", "viscosity", "poisson", "patch"])
-def test_effect_columns_are_the_parameter_derivative_of_the_gradient(term):
+@pytest.mark.parametrize("base,term", TERMS)
+def test_effect_columns_are_the_parameter_derivative_of_the_gradient(base, term):
     rng = np.random.default_rng(2)
-    m = _model()
+    m = _model(base)
     x = _x(m, rng)
     prev_x = x + 1e-3 * rng.standard_normal(x.shape)
 
     def grad(v):
         kw = {"friction": {"friction": v}, "viscosity": {"viscosity": v}, "poisson": {"poisson": v},
               "patch": {"patch": {"amp": v, "center": np.array([0.025, 0.02]), "radius": 0.02}}}[term]
-        spec = baseline_spec("stvk").copy(**kw)
-        base = scaled_model(m, spec)
-        ext = Extended(base, spec, h=-0.4, dt=0.25, prev=Extended(base, spec).strain_snapshot(prev_x))
+        spec = baseline_spec(base).copy(**kw)
+        sm = scaled_model(m, spec)
+        ext = Extended(sm, spec, h=-0.4, dt=0.25, prev=Extended(sm, spec).strain_snapshot(prev_x))
         return ext, ext.energy(x, hessian=False)[1]
 
     v, h = 0.8, 1e-5
@@ -71,13 +79,14 @@ def test_effect_columns_are_the_parameter_derivative_of_the_gradient(term):
     assert np.linalg.norm(col - fd) <= 1e-6 * max(1.0, np.linalg.norm(fd))
 
 
-def test_neutral_extensions_leave_the_baseline_energy_unchanged():
+@pytest.mark.parametrize("base", ["stvk", "wang"])
+def test_neutral_extensions_leave_the_baseline_energy_unchanged(base):
     rng = np.random.default_rng(3)
-    m = _model()
+    m = _model(base)
     x = _x(m, rng)
-    spec = baseline_spec("stvk")
+    spec = baseline_spec(base)
     E0, g0, _ = Extended(scaled_model(m, spec), spec).energy(x)
-    ext = spec.copy(friction=0.0, viscosity=0.0, poisson=0.0,
+    ext = spec.copy(friction=0.0, viscosity=0.0, poisson=0.0 if base == "stvk" else None,
                     patch={"amp": 0.0, "center": np.array([0.02, 0.02]), "radius": 0.01})
     E1, g1, _ = Extended(scaled_model(m, ext), ext, h=1.0, dt=1.0, prev=Extended(m, ext).strain_snapshot(x)).energy(x)
     assert E1 == pytest.approx(E0, rel=1e-12) and np.allclose(g1, g0, rtol=1e-12, atol=1e-15)
@@ -174,9 +183,8 @@ def test_heterogeneity_without_location_is_rejected(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def stretch_data(tmp_path_factory):
-    """A small virtual stretch test (world finer than the fit) and its diagnosis experiment."""
-    from ddsim import diagnose as D
+def stretch_bundle(tmp_path_factory):
+    """A small virtual stretch test (world finer than the fit)."""
     from ddsim.io import read_bundle
     from rig.virtual import capture
     out = tmp_path_factory.mktemp("stretch") / "stretch_warp"
@@ -186,8 +194,24 @@ def stretch_data(tmp_path_factory):
     capture({"name": "s", "kind": "cloth", "world": world,
              "experiment": {"name": "stretch_warp", "type": "stretch", "direction": "warp", "role": "fit"}},
             out, progress=False)
-    data, _ = D.prepare([read_bundle(out)], D.settings({"divisions": 4}))
+    return read_bundle(out)
+
+
+@pytest.fixture(scope="module")
+def stretch_data(stretch_bundle):
+    """Its diagnosis experiment on the St.VK baseline."""
+    from ddsim import diagnose as D
+    data, _ = D.prepare([stretch_bundle], D.settings({"divisions": 4}))
     return data
+
+
+@pytest.fixture(scope="module")
+def stretch_data_wang(stretch_bundle):
+    """Its diagnosis experiment on the Wang table baseline."""
+    from ddsim import diagnose as D
+    opts = D.settings({"divisions": 4, "baseline": {"model": "wang"}})
+    data, _ = D.prepare([stretch_bundle], opts)
+    return data, D.initial_spec(opts)
 
 
 @pytest.mark.parametrize("extra", [{}, {"friction": 0.5}, {"viscosity": 20.0}, {"poisson": 30.0},
@@ -218,6 +242,34 @@ def test_simulated_observations_jacobian_matches_finite_differences(stretch_data
         fd = (fp - fm) / (2 * h)
         err = np.nanmax(np.abs(fd - sim.J[..., i]))
         assert err <= rel_tol * np.nanmax(np.abs(fd)) + 1e-7, (spec.names()[i], err, np.nanmax(np.abs(fd)))
+
+
+@pytest.mark.parametrize("extra", [{}, {"friction": 0.5}, {"viscosity": 20.0},
+                                   {"patch": {"amp": 0.5, "center": np.array([0.05, 0.05]), "radius": 0.02}}])
+def test_wang_baseline_observations_jacobian_matches_finite_differences(stretch_data_wang, extra):
+    """The same sensitivities with the Wang tables as the baseline (log table entries)."""
+    from ddsim.diagnose.model import simulate
+    data, spec = stretch_data_wang
+    e = data.exps[0]
+    st = data.streams[e.name]
+    spec = spec.copy(**extra)
+    spec.values["C_uu"] = np.array([60.0, 90.0] + [80.0] * (len(spec.values["C_uu"]) - 2))
+    q = spec.pack()
+    cache = {}
+    sim = simulate(e, st, spec, cache, jacobian=True, tol=1e-11)
+    names = spec.names()
+    for i in range(len(q)):
+        if np.abs(sim.J[..., i]).max() < 1e-12:
+            continue
+        h = 1e-4 * max(1.0, abs(q[i])) if not names[i].startswith("log") else 1e-4
+        qp, qm = q.copy(), q.copy()
+        qp[i] += h
+        qm[i] -= h
+        fp = simulate(e, st, spec.unpack(qp), dict(cache), jacobian=False, tol=1e-11).pred
+        fm = simulate(e, st, spec.unpack(qm), dict(cache), jacobian=False, tol=1e-11).pred
+        fd = (fp - fm) / (2 * h)
+        err = np.nanmax(np.abs(fd - sim.J[..., i]))
+        assert err <= 2e-3 * np.nanmax(np.abs(fd)) + 1e-7, (names[i], err, np.nanmax(np.abs(fd)))
 
 
 def test_poisson_is_fitted_as_a_ratio_of_the_zero_strain_stiffnesses():

@@ -9,7 +9,7 @@ points (ddsim.cloth.curves), so the energy is E(x) = sum_curves sum_j c_j E_j(x)
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -77,13 +77,17 @@ class ClothModel:
             yield t, eps - t.rest, g, h
 
     def _scatter(self, elems, H):
-        key = id(elems)
-        if key not in self._pattern:
-            dof = (3 * elems[:, :, None] + np.arange(3)).reshape(len(elems), -1)
-            m = dof.shape[1]
-            self._pattern[key] = (np.repeat(dof, m, axis=1).ravel(), np.tile(dof, (1, m)).ravel(), dof)
-        r, c, dof = self._pattern[key]
-        return r, c, dof
+        return scatter_index(self._pattern, elems)
+
+    def membrane_terms(self):
+        """The membrane's strain terms (what the diagnosis' friction and viscosity act on)."""
+        return [t for t in self.terms if t.curve in MEMBRANE]
+
+    def reweighted(self, fn) -> "ClothModel":
+        """The model with every element's weight times fn(uv centres of the elements (n, 2)) (n,)."""
+        terms = [replace(t, weight=t.weight * fn(self.mesh.uv[t.elems].mean(1))) if t.curve in CURVES else t
+                 for t in self.terms]
+        return ClothModel(self.name, self.mesh, terms, self.curves, self.values, self.warp_angle, self._pattern)
 
     def _csr_pattern(self, groups):
         """The CSR structure of the Hessian summed over element groups (built once per group set):
@@ -199,6 +203,17 @@ class ClothModel:
 
     def with_curves(self, curves, values) -> "ClothModel":
         return ClothModel(self.name, self.mesh, self.terms, dict(curves), dict(values), self.warp_angle, self._pattern)
+
+
+def scatter_index(cache, elems):
+    """(rows, cols, dof) of the local (3k, 3k) blocks of elements `elems` (n, k) in the 3V system,
+    kept in `cache` under the array's id (element arrays are built once per model)."""
+    key = id(elems)
+    if key not in cache:
+        dof = (3 * elems[:, :, None] + np.arange(3)).reshape(len(elems), -1)
+        m = dof.shape[1]
+        cache[key] = (np.repeat(dof, m, axis=1).ravel(), np.tile(dof, (1, m)).ravel(), dof)
+    return cache[key]
 
 
 def _warp_frame(uv, warp_angle):

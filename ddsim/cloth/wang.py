@@ -381,6 +381,8 @@ class WangModel:
         dof = (3 * self.tris[:, :, None] + np.arange(3)).reshape(len(self.tris), 9)
         self._dof = dof
         self._rc = (np.repeat(dof, 9, axis=1).ravel(), np.tile(dof, (1, 9)).ravel())
+        self._pattern = {}
+        self._terms = _strain_terms(self.tris, self.beta, self.area)
 
     @property
     def n_dof(self):
@@ -465,12 +467,33 @@ class WangModel:
             out.update(self.bending.basis_energies(x, bend))
         return out
 
+    def _scatter(self, elems, H=None):
+        from ddsim.cloth.models import scatter_index
+        return scatter_index(self._pattern, elems)
+
+    def membrane_terms(self):
+        """The Green strain components G_uu, G_vv, 2 G_uv per triangle (weight: area) as Terms,
+        labelled with the St.VK curves they equal: what the diagnosis' friction and viscosity act on
+        (they do not enter this model's own energy)."""
+        return self._terms
+
+    def reweighted(self, fn) -> "WangModel":
+        """The model with every triangle's area and hinge's weight times fn(uv centres (n, 2)) (n,)."""
+        from dataclasses import replace
+        f = fn(self.mesh.uv[self.tris].mean(1))
+        new = object.__new__(WangModel)
+        new.__dict__.update(self.__dict__)
+        new.area = self.area * f
+        new._terms = [replace(t, weight=t.weight * f) for t in self._terms]
+        new.bending = self.bending.reweighted(fn(self.mesh.uv[self.bending.hinges].mean(1)))
+        return new
+
     def with_values(self, values) -> "WangModel":
         return self.with_curves(self.curves, values)
 
     def with_curves(self, curves, values) -> "WangModel":
         vals = {k: np.asarray(values[k], float) for k in self.curves}
-        if any(curves.get(k, self.curves[k]) != self.curves[k] for k in self.curves):
+        if any(not _same_grid(curves.get(k, self.curves[k]), self.curves[k]) for k in self.curves):
             return build_wang(self.mesh, self.warp_angle, {k: curves.get(k, self.curves[k]) for k in self.curves}, vals)
         new = object.__new__(WangModel)
         new.__dict__.update(self.__dict__)
@@ -482,6 +505,22 @@ class WangModel:
 def _warp_frame(uv, warp_angle):
     from ddsim.cloth.models import _warp_frame as wf
     return wf(uv, warp_angle)
+
+
+def _same_grid(a, b):
+    """Whether two grids or curves have the same nodes (a rebuilt one need not be the same object)."""
+    if a is b:
+        return True
+    if isinstance(a, TableGrid) or isinstance(b, TableGrid):
+        return a == b
+    return type(a) is type(b) and np.array_equal(a.knots, b.knots)
+
+
+def _strain_terms(tris, beta, area):
+    from ddsim.cloth.models import Term, _measure
+    return [Term("stretch_warp", tris, area, _measure(geo.green_diag, tris, beta, 0, constant_hessian=True)),
+            Term("stretch_weft", tris, area, _measure(geo.green_diag, tris, beta, 1, constant_hessian=True)),
+            Term("shear", tris, area, _measure(geo.green_shear, tris, beta, constant_hessian=True))]
 
 
 class HingeTable:
@@ -564,6 +603,13 @@ class HingeTable:
         new = object.__new__(HingeTable)
         new.__dict__.update(self.__dict__)
         new.values = {k: np.asarray(values[k], float) for k in self.names}
+        return new
+
+    def reweighted(self, factor):
+        """The table with every hinge's weight times `factor` (n,)."""
+        new = object.__new__(HingeTable)
+        new.__dict__.update(self.__dict__)
+        new.w = self.w * factor
         return new
 
 

@@ -22,17 +22,24 @@ from scipy import stats
 
 from ddsim.cloth.experiment import build_experiment
 from ddsim.cloth.models import build_model
+from ddsim.cloth import wang
 from ddsim.diagnose import candidates as cand
+from ddsim.diagnose import model as xmodel
 from ddsim.diagnose.fitting import Data, evaluate, levenberg_marquardt, log, score_statistic
-from ddsim.diagnose.model import Spec, baseline_spec, patch_field, scaled_model, sigma, streams_for
+from ddsim.diagnose.model import (TRIAL_NEWTON_BUDGET, Spec, baseline_spec, patch_field, scaled_model, sigma,
+                                  streams_for)
 from ddsim.solve import factorize
 
 STAGES = (("stretch", ("stretch_warp", "stretch_weft"), ("stretch",)),
           ("shear", ("shear",), ("shear",)),
           ("bend", ("bend_warp", "bend_weft"), ("bend",)))
+# the Wang baseline's: the uniaxial tests see C_uu, C_vv and (through the contraction) C_uv
+TABLE_STAGES = (("stretch", ("C_uu", "C_uv", "C_vv"), ("stretch",)),
+                ("shear", ("C_ss",), ("shear",)),
+                ("bend", None, ("bend",)))             # None: every bend_<deg> curve
 
 DEFAULTS = {
-    "baseline": {"model": "stvk", "isotropic": True, "bending_isotropic": True},
+    "baseline": {"model": "stvk", "isotropic": True, "bending_isotropic": True, "table": {}},
     "divisions": 8, "frames_per_experiment": 0, "folds": 3, "alpha": 1e-3, "min_gain": 0.15, "z": 2.5,
     "max_findings": 3, "max_candidates": 3, "patch_radius_m": [0.02, 0.03], "patch_grid": 9,
     "max_iter": 10, "bootstrap": 400, "seed": 0,
@@ -66,13 +73,21 @@ def take_frames(e, fids):
                    frame_ids=np.asarray(e.frame_ids)[fids])
 
 
+def initial_spec(opts):
+    """The baseline's Spec before fitting, from the `baseline` settings."""
+    b = opts["baseline"]
+    return baseline_spec(b["model"], b["isotropic"], b["bending_isotropic"], table=b.get("table"))
+
+
 def prepare(bundles, opts):
     base = opts["baseline"]["model"]
+    spec = initial_spec(opts)              # a table model is built on the baseline's grid
+    curves, values = (spec.curves, spec.values) if base == "wang" else (None, None)
     repairs, exps, streams = [], [], {}
     for b in bundles:
         if b.experiment.get("role", "fit") != "fit":
             continue
-        e = build_experiment(b, lambda mesh, warp: build_model(base, mesh, warp), opts["divisions"], 1)
+        e = build_experiment(b, lambda mesh, warp: build_model(base, mesh, warp, curves, values), opts["divisions"], 1)
         e = take_frames(e, frame_choice(e.n_frames, opts["frames_per_experiment"]))
         exps.append(e)
         streams[e.name] = streams_for(e, b)
@@ -105,9 +120,14 @@ def _indices(spec, curves):
 
 def fit_baseline(data, spec, opts):
     """Stage by stage (stretch, shear, bending; notes ch. 5), each from a coarse scale search,
-    then all parameters together, with the Huber loss."""
-    for stage, curves, types in STAGES:
+    then all parameters together, with the Huber loss. Strain-dependent tables: the stages on
+    constant tables (fit_table)."""
+    fine = spec
+    if _strain_tables(spec):
+        spec = xmodel.coarse_table(spec, 0.0)
+    for stage, curves, types in (TABLE_STAGES if spec.base == "wang" else STAGES):
         sub = _subset(data, types)
+        curves = [c for c in spec.curves if c.startswith("bend_")] if curves is None else curves
         free = [c for c in curves if c in spec.free_curves]
         if not sub.exps or not free:
             continue
@@ -127,13 +147,37 @@ def fit_baseline(data, spec, opts):
         spec, cost, _, _, it = levenberg_marquardt(sub, spec.unpack(q0), sub.masks(), max_iter=opts["max_iter"],
                                                    fixed=fixed)
         log(f"baseline {stage}: cost {cost:.4g} after {it} iterations")
+    if spec is not fine and _strain_tables(fine):
+        spec = xmodel.refine_table(spec, fine)
     return refit(data, spec, data.masks(), opts)
 
 
 def refit(data, spec, masks, opts, weights=None, robust=True):
+    if _strain_tables(spec):
+        return fit_table(data, spec, masks, opts, weights, robust)
     spec, cost, w, ev, it = levenberg_marquardt(data, spec, masks, weights=weights, max_iter=opts["max_iter"],
                                                 robust=robust)
     return spec, cost, w, ev
+
+
+def _strain_tables(spec):
+    return spec.base == "wang" and len(spec.curves[wang.COMPONENTS[0]].strain) > 1
+
+
+def fit_table(data, spec, masks, opts, weights=None, robust=True):
+    """Coarse to fine for the Wang tables: fit constant tables (the secant entries at the strain
+    reached, see coarse_table) with the spec's effects, then every entry from there. Straight from
+    a strain-dependent table, the fit of an effect stays in the basin the table found without it:
+    on hidden hysteresis the baseline's tables mimic the loop by stiffening (entry 0.01 N/m at zero
+    strain, 270 at 0.18) and the friction fit from them ends at a cost 1.8x the one from constant
+    tables (13,250 against 7,425, friction 1.2 N/m against 5.6)."""
+    ev0 = evaluate(data, spec, masks, weights, jacobian=False)
+    level = cand.strain_level(data, spec, ev0) if ev0 is not None else 0.0
+    c, _, w, _, _ = levenberg_marquardt(data, xmodel.coarse_table(spec, level), masks, weights=weights,
+                                        max_iter=opts["max_iter"], robust=robust)
+    fine, cost, w, ev, _ = levenberg_marquardt(data, xmodel.refine_table(c, spec), masks, weights=w if robust else weights,
+                                               max_iter=opts["max_iter"], robust=robust)
+    return fine, cost, w, ev
 
 
 # --- screening ----------------------------------------------------------------------------------
@@ -152,7 +196,6 @@ def patch_scan(data, spec, ev, weights, opts):
         sim = ev.sims[e.name]
         W = np.where(e.weight > 0, e.weight, 0.0) / sigma(e) ** 2 * weights[e.name]
         m = scaled_model(e.scene.model, spec)
-        mem = [t for t in m.terms if t.curve in cand.MEMBRANE + cand.BENDING]
         for f, x in enumerate(sim.xs):
             bc = e.frames[f]
             from ddsim.diagnose.model import Extended, frame_bc
@@ -162,10 +205,7 @@ def patch_scan(data, spec, ev, weights, opts):
             cols = []
             for r in radii:
                 for c in centres:
-                    terms = [t.__class__(t.curve, t.elems, t.weight * patch_field(m.mesh.uv[t.elems].mean(1), c, r),
-                                         t.measure, t.rest) for t in mem]
-                    from ddsim.cloth.models import ClothModel
-                    bm = ClothModel(m.name, m.mesh, terms, m.curves, m.values, m.warp_angle, m._pattern)
+                    bm = m.reweighted(lambda uv: patch_field(uv, c, r))
                     cols.append(bm.energy(x, hessian=False)[1])
             C = -(e.scene.Bt @ np.column_stack(cols))
             dy = lu.solve(C)
@@ -264,10 +304,15 @@ def heldout(data, spec, opts, weights, fold_of, label):
         cost0 = float(r @ r)
         evt = None
         # the step must lower the training cost (one simulation gives the training residuals and the
-        # held-out predictions); else halve it, and at last keep the full-data fit
+        # held-out predictions); else halve it, and at last keep the full-data fit. A step that does
+        # not simulate is given up like a Levenberg-Marquardt trial (TRIAL_NEWTON_BUDGET), and the
+        # frames it did solve leave the start cache: from them the full-data fit itself failed once
+        cache = dict(data.cache)
         for t in (1.0, 0.5, 0.25, 0.0):
             fitted = spec.unpack(np.clip(q + t * step, lo, hi))
-            evt = evaluate(data, fitted, train, weights, jacobian=False)
+            data.cache.clear()
+            data.cache.update(cache)
+            evt = evaluate(data, fitted, train, weights, jacobian=False, budget=TRIAL_NEWTON_BUDGET if t else None)
             if evt is not None and (t == 0.0 or float(evt.r @ evt.r) <= cost0):
                 break
         if evt is None:
@@ -526,6 +571,13 @@ class Finding:
     after: dict
 
 
+def _baseline_options(b):
+    if b["model"] == "wang":
+        from ddsim.diagnose.model import WANG_TABLE
+        return {"table": {**WANG_TABLE, **(b.get("table") or {})}, "linear": False}
+    return {"isotropic": b["isotropic"], "bending_isotropic": b["bending_isotropic"], "linear": True}
+
+
 def diagnose(bundles, cfg=None, progress=True):
     """Run the diagnosis on measurement bundles; returns the diagnosis dict (docs/formats.md)."""
     opts = settings(cfg)
@@ -534,12 +586,19 @@ def diagnose(bundles, cfg=None, progress=True):
     if not data.exps:
         raise ValueError("diagnose: no fitting experiment (role: fit) among the bundles")
     b = opts["baseline"]
-    spec = baseline_spec(b["model"], b["isotropic"], b["bending_isotropic"])
+    spec = initial_spec(opts)
     if all(e.type == "bend" for e in data.exps):
         # bend tests do not determine the membrane: fitted to them, its stiffness ran to the lower
         # bound (0.01 N/m), the sample stretched to twice its length and frame solves failed
-        spec = spec.copy(held=tuple(cand.MEMBRANE))
-        log(f"no membrane test: {', '.join(cand.MEMBRANE)} held at the baseline's values")
+        spec = spec.copy(held=tuple(cand.membrane_of(spec)))
+        log(f"no membrane test: {', '.join(cand.membrane_of(spec))} held at the baseline's values")
+    if spec.base == "wang" and "bend" not in {e.type for e in data.exps}:
+        # 15 bending entries no test sees: left free on stretch tests they ran to their bound (0)
+        # (the shear entries are not held: the stretch tests' clamps shear the strip, C_ss matters)
+        untested = [c for c in spec.curves if c.startswith("bend_")]
+        if untested:
+            spec = spec.copy(held=tuple(dict.fromkeys(spec.held + tuple(untested))))
+            log(f"no test of {', '.join(untested)}: held at the baseline's values")
     baseline_covers = cand.covers(spec)
     log(f"baseline {b['model']} (covers: {', '.join(baseline_covers) or 'nothing'}) on "
         f"{', '.join(e.name for e in data.exps)}")
@@ -562,6 +621,9 @@ def diagnose(bundles, cfg=None, progress=True):
     n_obs = len(ev.r)
     findings, rounds, done = [], [], set()
     current_cv = heldout(data, spec, opts, weights, fold_of, "baseline")
+    if current_cv is None:
+        raise RuntimeError(f"diagnose: the fitted baseline {b['model']} cannot be cross-validated: its refit on "
+                           "part of the frames does not simulate every frame (a static solve failed; log above)")
     first_cv = current_cv
     ctx = (data, opts, weights, fold_of, rng, n_obs)
     while len(findings) < int(opts["max_findings"]):
@@ -588,8 +650,7 @@ def diagnose(bundles, cfg=None, progress=True):
     final_ev = evaluate(data, spec, data.masks(), weights, jacobian=False) or baseline_ev
     out = {
         "specimen": bundles[0].specimen.get("name", ""),
-        "baseline": {"model": b["model"], "options": {"isotropic": b["isotropic"],
-                                                     "bending_isotropic": b["bending_isotropic"], "linear": True},
+        "baseline": {"model": b["model"], "options": _baseline_options(b),
                      "covers": baseline_covers, "parameters": baseline_spec_json, "fit_seconds": baseline_seconds},
         "experiments": [e.name for e in data.exps],
         "divisions": int(opts["divisions"]), "folds": int(opts["folds"]),

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ddsim.cloth import wang
 from ddsim.cloth.models import BENDING, MEMBRANE  # noqa: F401  (re-exported for the scan)
 
 CAUSES = ("hysteresis", "strain_stiffening", "anisotropy", "poisson_coupling", "bending_nonlinearity",
@@ -30,26 +31,53 @@ def has_type(data, *types):
     return any(e.type in types for e in data.exps)
 
 
+# what the Wang et al. 2011 tables represent by construction (ddsim.cloth.wang): C_uu and C_vv
+# apart, C_uv, stiffness over the strain nodes, bending per fold-line angle over curvature knots
+TABLE_CAUSES = ("anisotropy", "strain_stiffening", "poisson_coupling", "bending_nonlinearity", "bending_anisotropy")
+
+
+def membrane_of(spec):
+    """The spec's membrane curves."""
+    return wang.COMPONENTS if spec.base == "wang" else MEMBRANE
+
+
+def _table_covers(spec):
+    grid = spec.curves[wang.COMPONENTS[0]]
+    bends = [c for c in spec.curves if c.startswith("bend_")]
+    out = ["anisotropy", "poisson_coupling"]
+    if len(grid.strain) >= 2:
+        out.append("strain_stiffening")
+    if all(spec.curves[c].n >= 3 for c in bends):
+        out.append("bending_nonlinearity")
+    if len(bends) >= 2:
+        out.append("bending_anisotropy")
+    return out
+
+
 def covers(spec):
     """Causes the model already represents."""
-    out = []
-    if "stretch_weft" not in spec.ties:
-        out.append("anisotropy")
-    if "bend_weft" not in spec.ties:
-        out.append("bending_anisotropy")
-    if all(spec.curves[c].n >= 3 for c in ("stretch_warp", "stretch_weft")):
-        out.append("strain_stiffening")
-    if all(spec.curves[c].n >= 3 for c in ("bend_warp", "bend_weft")):
-        out.append("bending_nonlinearity")
+    if spec.base == "wang":
+        out = _table_covers(spec)
+    else:
+        out = []
+        if "stretch_weft" not in spec.ties:
+            out.append("anisotropy")
+        if "bend_weft" not in spec.ties:
+            out.append("bending_anisotropy")
+        if all(spec.curves[c].n >= 3 for c in ("stretch_warp", "stretch_weft")):
+            out.append("strain_stiffening")
+        if all(spec.curves[c].n >= 3 for c in ("bend_warp", "bend_weft")):
+            out.append("bending_nonlinearity")
     for name, cause in (("friction", "hysteresis"), ("viscosity", "rate_dependence"), ("poisson", "poisson_coupling"),
                         ("patch", "heterogeneity"), ("bias", "force_sensor_offset"), ("time_offset", "time_offset")):
-        if getattr(spec, name) is not None:
+        if getattr(spec, name) is not None and cause not in out:
             out.append(cause)
     return out
 
 
-def _strain_level(data, spec, curve, ev):
-    """90th percentile over frames of the 90th-percentile element strain of `curve`."""
+def strain_level(data, spec, ev, curve="stretch_warp"):
+    """90th percentile over frames of the 90th-percentile element strain of `curve` (a membrane
+    term's label: for the Wang tables, G_uu)."""
     from ddsim.diagnose.model import scaled_model
     levels = []
     for e in data.exps:
@@ -57,8 +85,9 @@ def _strain_level(data, spec, curve, ev):
         if sim is None:
             continue
         m = scaled_model(e.scene.model, spec)
+        terms = m.membrane_terms() if curve in MEMBRANE else [t for t in m.terms if t.curve == curve]
         for x in sim.xs:
-            s = [np.abs(eps)[t.weight > 0] for t, eps, _, _ in m._groups(x) if t.curve == curve]
+            s = [np.abs(t.measure(x, hessian=False)[0] - t.rest)[t.weight > 0] for t in terms if t.curve == curve]
             if s and len(np.concatenate(s)):
                 levels.append(np.percentile(np.concatenate(s), 90))
     return float(np.max(levels)) if levels else 0.0
@@ -83,6 +112,8 @@ def _add_knot(spec, curves, level):
 def extend(cause, spec, data, ev):
     """The extended model for `cause` from the current `spec`, or None if it does not apply."""
     exps_of = lambda *t: [e for e in data.exps if e.type in t]  # noqa: E731
+    if spec.base == "wang" and cause in TABLE_CAUSES:
+        return None                     # the tables' grid is the user's choice (diagnose.baseline.table)
     any_cords = any(st.cords for st in data.streams.values())
     if cause == "anisotropy":
         if "stretch_weft" not in spec.ties or not exps_of("stretch", "corner_pull"):
@@ -104,12 +135,12 @@ def extend(cause, spec, data, ev):
         curves = [c for c in ("stretch_warp", "stretch_weft") if c not in spec.ties and spec.curves[c].n < 3]
         if not curves or not exps_of("stretch"):
             return None
-        return _add_knot(spec, curves, _strain_level(data, spec, "stretch_warp", ev))
+        return _add_knot(spec, curves, strain_level(data, spec, ev, "stretch_warp"))
     if cause == "bending_nonlinearity":
         curves = [c for c in ("bend_warp", "bend_weft") if c not in spec.ties and spec.curves[c].n < 3]
         if not curves or not exps_of("bend"):
             return None
-        return _add_knot(spec, curves, _strain_level(data, spec, "bend_warp", ev))
+        return _add_knot(spec, curves, strain_level(data, spec, ev, "bend_warp"))
     if cause == "poisson_coupling":
         if spec.poisson is not None or spec.base != "stvk" or not exps_of("stretch"):
             return None
@@ -134,7 +165,3 @@ def extend(cause, spec, data, ev):
     if cause == "heterogeneity":
         return None                     # scanned separately (ddsim.diagnose.scan_patch)
     raise ValueError(f"unknown cause {cause!r}")
-
-
-def membrane_curves():
-    return MEMBRANE

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import scipy.sparse as sp
 
+from ddsim.cloth import wang
 from ddsim.cloth.curves import StiffnessCurve
 from ddsim.cloth.experiment import initial_positions
 from ddsim.cloth.models import BENDING, MEMBRANE, ClothModel
@@ -167,11 +168,9 @@ class Spec:
 
     def to_json(self):
         d = {"base": self.base, "ties": dict(self.ties),
-             "curves": {c: {"knots": self.curves[c].knots.tolist(), "values": np.asarray(self.values[c]).tolist()}
-                        for c in self.free_curves}}
+             "curves": {c: _curve_json(self.curves[c], self.values[c]) for c in self.free_curves}}
         if self.held:
-            d["held"] = {c: {"knots": self.curves[c].knots.tolist(), "values": np.asarray(self.values[c]).tolist()}
-                         for c in self.held if c not in self.ties}
+            d["held"] = {c: _curve_json(self.curves[c], self.values[c]) for c in self.held if c not in self.ties}
         for name in ("friction", "viscosity", "poisson", "time_offset"):
             if getattr(self, name) is not None:
                 d[name] = float(getattr(self, name))
@@ -185,6 +184,15 @@ class Spec:
         if self.bias is not None:
             d["bias_N"] = {k: float(v) for k, v in self.bias.items()}
         return d
+
+
+def _curve_json(curve, values):
+    """knots (strain or curvature) and values; a Wang table grid adds its angle nodes (deg), the
+    values then in its order: [node 0, (node 1, every angle), ...] (ddsim.cloth.wang.TableGrid)."""
+    d = {"knots": np.asarray(curve.knots, float).tolist(), "values": np.asarray(values, float).tolist()}
+    if hasattr(curve, "angle"):
+        d["angles_deg"] = np.degrees(curve.angle).tolist()
+    return d
 
 
 def poisson_scale(spec: Spec):
@@ -205,7 +213,53 @@ def poisson_scale(spec: Spec):
     return s, {m: s * d for m, d in dlog.items()}
 
 
-def baseline_spec(base, isotropic=True, bending_isotropic=True, values=None):
+# The Wang et al. 2011 baseline's tables (ddsim.cloth.wang), sized for the diagnosis' tests (warp
+# and weft strips, warp and weft bends): one angle node (the entries do not vary with the strain's
+# angle: C_uu, C_vv, C_uv, C_ss apart, so orthotropic), strain nodes at 0 and ARCSim's last row
+# (Green 0.18), fold lines at 0 and 90 deg over three curvature knots (1/m). Entries no test
+# determines wreck the held-out refits: with the notes' five angle nodes, the baseline's held-out
+# error on a hysteresis dataset was 0.997 mm and the friction candidate's 18.8 mm (against 0.911
+# and 0.601 mm on one node). A protocol with bias tests can name more angles (diagnose.baseline.table).
+WANG_TABLE = {"angles_deg": [0.0], "strain": [0.0, wang.STRAIN_SAT], "bend_angles_deg": [0.0, 90.0],
+              "kappa": [0.0, 20.0, 40.0]}
+
+
+def coarse_table(spec: Spec, level: float) -> Spec:
+    """The spec on constant tables (one strain node: no strain or angle dependence, a linear
+    orthotropic membrane), each component at the mean over angles of its entry interpolated at
+    Green strain `level`; the effects kept. Where a table fit starts (fit_table)."""
+    out = spec.copy()
+    for c in wang.COMPONENTS:
+        g, v = spec.curves[c], np.asarray(spec.values[c], float)
+        if len(g.strain) == 1:
+            continue
+        A = len(g.angle)
+        rows = np.vstack([np.full(A, v[0]), v[1:].reshape(-1, A)])            # (strain nodes, angles)
+        at = [np.interp(level, g.strain, rows[:, a]) for a in range(A)]
+        out.curves[c] = wang.TableGrid((0.0,), g.angle)
+        out.values[c] = np.array([float(np.mean(at))])
+    return out
+
+
+def refine_table(coarse: Spec, fine: Spec) -> Spec:
+    """`fine`'s table grids with every entry at `coarse`'s constant value, and `coarse`'s effects."""
+    out = coarse.copy()
+    for c in wang.COMPONENTS:
+        out.curves[c] = fine.curves[c]
+        out.values[c] = np.full(fine.curves[c].n, float(np.mean(coarse.values[c])))
+    return out
+
+
+def baseline_spec(base, isotropic=True, bending_isotropic=True, values=None, table=None):
+    """The baseline's Spec: one control point per curve (ties for an isotropic one), or for
+    base "wang" the tables of `table` (keys of WANG_TABLE; no ties: the tables are anisotropic)."""
+    if base == "wang":
+        t = {**WANG_TABLE, **(table or {})}
+        curves = wang.default_curves(tuple(t["angles_deg"]), tuple(t["bend_angles_deg"]), tuple(t["kappa"]))
+        grid = wang.default_grid(tuple(t["angles_deg"]), tuple(t["strain"]))
+        curves.update({c: grid for c in wang.COMPONENTS})
+        vals = values or wang.default_values(curves)
+        return Spec(base, curves, {k: np.asarray(v, float) for k, v in vals.items()})
     curves = {c: StiffnessCurve([0.0]) for c in MEMBRANE + BENDING}
     vals = values or {"stretch_warp": [200.0], "stretch_weft": [200.0], "shear": [30.0],
                       "bend_warp": [2e-6], "bend_weft": [2e-6]}
@@ -328,22 +382,13 @@ def patch_field(uv, center, radius):
     return 0.5 * (1.0 - np.tanh((r - radius) / (0.5 * w)))
 
 
-def _centres(model, elems):
-    return model.mesh.uv[elems].mean(1)
-
-
 def scaled_model(model: ClothModel, spec: Spec) -> ClothModel:
     """The baseline model with the spec's values and, for a patch, its weights times 1 + a b."""
     m = model.with_curves(spec.resolved_curves(), spec.resolved_values())
     if spec.patch is None or spec.patch["amp"] == 0.0:
         return m
-    terms = []
-    for t in m.terms:
-        if t.curve in MEMBRANE + BENDING:
-            b = patch_field(_centres(m, t.elems), spec.patch["center"], spec.patch["radius"])
-            t = replace(t, weight=t.weight * (1.0 + spec.patch["amp"] * b))
-        terms.append(t)
-    return ClothModel(m.name, m.mesh, terms, m.curves, m.values, m.warp_angle, m._pattern)
+    a, c, r = spec.patch["amp"], spec.patch["center"], spec.patch["radius"]
+    return m.reweighted(lambda uv: 1.0 + a * patch_field(uv, c, r))
 
 
 class Extended:
@@ -351,7 +396,7 @@ class Extended:
 
     def __init__(self, model: ClothModel, spec: Spec, h=0.0, dt=None, prev=None, dh=0.0, budget=None):
         self.m, self.spec, self.h, self.dt, self.prev, self.dh = model, spec, h, dt, prev, dh
-        self.membrane = [t for t in model.terms if t.curve in MEMBRANE]
+        self.membrane = model.membrane_terms()
         # Scene.solve takes no iteration limit: the energy refuses Hessians beyond `budget` per solve
         # instead (None: no limit), which ends the Newton solve (a SolveError) and the trial with it
         self.budget, self.spent = budget, 0
@@ -494,14 +539,9 @@ class Extended:
                 pairs.append((tu.elems, tu.weight[:, None] * (ev[:, None] * gu + eu[:, None] * gv)))
             out["poisson"] = col(pairs)
         if s.patch is not None:
-            # d/da of sum w (1 + a b) Psi(eps): the membrane energy gradient with weights w b
-            terms = []
-            for t in self.m.terms:
-                if t.curve in MEMBRANE + BENDING:
-                    b = patch_field(_centres(self.m, t.elems), s.patch["center"], s.patch["radius"])
-                    terms.append(replace(t, weight=t.weight * b / (1.0 + s.patch["amp"] * b)))
-            bm = ClothModel(self.m.name, self.m.mesh, terms, self.m.curves, self.m.values, self.m.warp_angle,
-                            self.m._pattern)
+            # d/da of sum w (1 + a b) Psi(eps): the energy gradient with weights w b
+            a, c, r = s.patch["amp"], s.patch["center"], s.patch["radius"]
+            bm = self.m.reweighted(lambda uv: patch_field(uv, c, r) / (1.0 + a * patch_field(uv, c, r)))
             out["patch"] = bm.energy(x, hessian=False)[1]
         return out
 

@@ -31,7 +31,8 @@ def _strain(e, spec, xs):
     m = scaled_model(e.scene.model, spec)
     out = []
     for x in xs:
-        s = [np.abs(eps)[t.weight > 0] for t, eps, _, _ in m._groups(x) if t.curve in ("stretch_warp", "stretch_weft")]
+        s = [np.abs(t.measure(x, hessian=False)[0] - t.rest)[t.weight > 0] for t in m.membrane_terms()
+             if t.curve in ("stretch_warp", "stretch_weft")]
         out.append(np.percentile(np.concatenate(s), 90) if s else 0.0)
     return np.asarray(out)
 
