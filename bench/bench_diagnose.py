@@ -1,8 +1,11 @@
 """Diagnosis benchmark: time of a full diagnosis of one cloth specimen (goal: under 10 minutes on
 2 cores) and how it splits across the baseline and the candidates; with --causes, the detection
-rate over seeds for each hidden cause (and the null).
+rate over seeds for each hidden cause (and the null). --baselines stvk,wang runs each dataset
+from each baseline (wang: the Wang et al. 2011 tables, docs/diagnose.md); --truth names the world's
+material (a shipped table such as 11oz-black-denim, or stvk_isotropic).
 
     .venv/bin/python bench/bench_diagnose.py [--causes all|hysteresis,...] [--seeds 3] [--null 10] [--two 3]
+        [--baselines stvk,wang] [--truth 11oz-black-denim] [--no-full]
 """
 from __future__ import annotations
 
@@ -16,6 +19,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -32,8 +37,9 @@ EXPS = {"stretch_warp": {"type": "stretch", "direction": "warp", "role": "fit"},
 BENDING = ("bending_nonlinearity", "bending_anisotropy")
 
 
-def dataset(tmp, seed, effects, names, divisions):
-    w = {"truth": {"synthetic": "stvk_isotropic"}, "divisions": divisions, "seed": seed,
+def dataset(tmp, seed, effects, names, divisions, truth="stvk_isotropic"):
+    w = {"truth": {"synthetic": truth} if truth == "stvk_isotropic" else {"table": truth},
+         "divisions": divisions, "seed": seed,
          "noise": {"position_m": 3e-4, "force_rel": 0.01, "force_offset_N": 0.005},
          "protocol": {"max_force_N": 1.5, "cycles": 3, "frames_per_ramp": 3, "hold_frames": 3,
                       "rate_factors": [1, 3, 1]}, "effects": effects}
@@ -53,60 +59,82 @@ def main():
     ap.add_argument("--two", type=int, default=0, help="datasets with anisotropy + hysteresis hidden together")
     ap.add_argument("--divisions", type=int, default=8, help="fitting grid")
     ap.add_argument("--world", type=int, default=16, help="world mesh divisions")
+    ap.add_argument("--baselines", default="stvk", help="comma list of baseline models (stvk, wang, ...)")
+    ap.add_argument("--truth", default="stvk_isotropic", help="the world's material: stvk_isotropic or a table")
+    ap.add_argument("--no-full", action="store_true", help="skip the timed full diagnosis")
     a = ap.parse_args()
-    cfg = {"divisions": a.divisions}
+    bases = [b for b in a.baselines.split(",") if b]
+    cfgs = {b: {"divisions": a.divisions, "baseline": {"model": b}} for b in bases}
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
-        # one full diagnosis, all four experiments, with a hidden hysteresis
-        t0 = time.time()
-        bundles = dataset(tmp / "full", 1, [draw_effect("hysteresis", 1)], list(EXPS), a.world)
-        t_rig = time.time() - t0
-        doc, _ = diagnose(bundles, cfg)
-        print(f"full diagnosis (4 experiments, world {a.world} div, fit {a.divisions} div): "
-              f"{doc['seconds']:.1f} s (rig {t_rig:.1f} s); goal < 600 s")
-        print(f"  baseline fit {doc['baseline']['fit_seconds']:.1f} s")
-        for rd in doc["rounds"]:
-            for r in rd["candidates"]:
-                if r.get("tested"):
-                    print(f"  round {rd['round']} {r['cause']:22s} fit+CV {r['fit_seconds']:.1f} s, "
-                          f"gain {r['heldout']['gain']:.1%}, {'kept' if r['significant'] else 'rejected'}")
-        print(f"  result: {doc['result']}")
+        full = {}
+        if not a.no_full:
+            # one full diagnosis, all four experiments, with a hidden hysteresis
+            t0 = time.time()
+            bundles = dataset(tmp / "full", 1, [draw_effect("hysteresis", 1)], list(EXPS), a.world, a.truth)
+            t_rig = time.time() - t0
+            for b in bases:
+                doc, _ = diagnose(bundles, cfgs[b])
+                full[b] = doc["seconds"]
+                print(f"full diagnosis from {b} (4 experiments, world {a.world} div, fit {a.divisions} div): "
+                      f"{doc['seconds']:.1f} s (rig {t_rig:.1f} s); goal < 600 s")
+                print(f"  baseline fit {doc['baseline']['fit_seconds']:.1f} s")
+                for rd in doc["rounds"]:
+                    for r in rd["candidates"]:
+                        if r.get("tested"):
+                            print(f"  round {rd['round']} {r['cause']:22s} fit+CV {r['fit_seconds']:.1f} s, "
+                                  f"gain {r['heldout']['gain']:.1%}, {'kept' if r['significant'] else 'rejected'}")
+                print(f"  result: {doc['result']}")
         causes = list(CAUSES) if a.causes == "all" else [c for c in a.causes.split(",") if c]
-        rows = []
+        hits = {(c, b): 0 for c in causes + ["null", "two"] for b in bases}
+        secs = {b: [] for b in bases}
+
+        def run(label, bundles):
+            out = {}
+            for b in bases:
+                d, _ = diagnose(bundles, cfgs[b])
+                secs[b].append(d["seconds"])
+                print(f"  {label} from {b}: covers {d['baseline']['covers']}, found "
+                      f"{[(f['cause'], round(f['gain'], 2)) for f in d['findings']]}, held-out "
+                      f"{d['heldout_error_mm']['baseline']:.3f} -> {d['heldout_error_mm']['final']:.3f} mm "
+                      f"in {d['seconds']:.0f} s")
+                out[b] = d
+            return out
+
         for cause in causes:
-            hits = 0
             for s in range(a.seeds):
                 eff = draw_effect(cause, 1000 + s)
                 names = ["bend_warp", "bend_weft"] if cause in BENDING else ["stretch_warp", "stretch_weft"]
-                b = dataset(tmp / f"{cause}{s}", 50 + s, [eff], names, a.world)
-                d, _ = diagnose(b, cfg)
-                first = d["findings"][0] if d["findings"] else None
-                ok = bool(first and first["cause"] == cause and first["gain"] >= 0.3)
-                hits += ok
-                print(f"  {cause} seed {s} magnitude {eff['magnitude']:.3g}: found "
-                      f"{[(f['cause'], round(f['gain'], 2)) for f in d['findings']]} in {d['seconds']:.0f} s")
-            rows.append((cause, hits))
-        null_hits = 0
+                docs = run(f"{cause} seed {s} magnitude {eff['magnitude']:.3g}",
+                           dataset(tmp / f"{cause}{s}", 50 + s, [eff], names, a.world, a.truth))
+                for b, d in docs.items():
+                    first = d["findings"][0] if d["findings"] else None
+                    hits[(cause, b)] += bool(first and first["cause"] == cause and first["gain"] >= 0.3)
         for s in range(a.null):
             names = ["stretch_warp", "stretch_weft"] if s % 2 == 0 else ["bend_warp", "bend_weft"]
-            d, _ = diagnose(dataset(tmp / f"null{s}", 500 + s, [], names, a.world), cfg)
-            null_hits += bool(d["findings"])
-            print(f"  null seed {s}: {d['result']}")
-        two_hits = 0
+            docs = run(f"null seed {s}", dataset(tmp / f"null{s}", 500 + s, [], names, a.world, a.truth))
+            for b, d in docs.items():
+                hits[("null", b)] += bool(d["findings"])
         for s in range(a.two):
             effs = [draw_effect("anisotropy", 2000 + s), draw_effect("hysteresis", 3000 + s)]
-            d, _ = diagnose(dataset(tmp / f"two{s}", 700 + s, effs, ["stretch_warp", "stretch_weft"], a.world), cfg)
-            found = [(f["cause"], round(f["gain"], 2)) for f in d["findings"]]
-            two_hits += {"anisotropy", "hysteresis"} <= {f[0] for f in found}
-            print(f"  two effects seed {s} ({[round(e['magnitude'], 3) for e in effs]}): found {found}")
-        print("\ncause                  named first with gain >= 30%")
-        for cause, hits in rows:
-            print(f"{cause:22s} {hits}/{a.seeds}")
+            docs = run(f"two effects seed {s} ({[round(e['magnitude'], 3) for e in effs]})",
+                       dataset(tmp / f"two{s}", 700 + s, effs, ["stretch_warp", "stretch_weft"], a.world, a.truth))
+            for b, d in docs.items():
+                hits[("two", b)] += {"anisotropy", "hysteresis"} <= {f["cause"] for f in d["findings"]}
+        print(f"\ntruth {a.truth}")
+        print(f"{'cause':22s} " + " ".join(f"{b:>10s}" for b in bases) + "   (named first with gain >= 30%)")
+        for cause in causes:
+            print(f"{cause:22s} " + " ".join(f"{hits[(cause, b)]:>8d}/{a.seeds}" for b in bases))
         if a.two:
-            print(f"anisotropy + hysteresis: both found in {two_hits}/{a.two}")
+            print(f"{'aniso + hysteresis':22s} " + " ".join(f"{hits[('two', b)]:>8d}/{a.two}" for b in bases)
+                  + "   (both found)")
         if a.null:
-            print(f"null: {null_hits}/{a.null} datasets report a finding (goal: at most 1 of 10)")
-        print(json.dumps({"full_seconds": doc["seconds"]}))
+            print(f"{'null':22s} " + " ".join(f"{hits[('null', b)]:>8d}/{a.null}" for b in bases)
+                  + "   (datasets with a finding; goal: at most 1 of 10)")
+        for b in bases:
+            if secs[b]:
+                print(f"{b}: median diagnosis {np.median(secs[b]):.0f} s over {len(secs[b])}")
+        print(json.dumps({"full_seconds": full}))
 
 
 if __name__ == "__main__":
