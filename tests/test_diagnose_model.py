@@ -221,19 +221,37 @@ def stretch_data_wang(stretch_bundle):
 def test_simulated_observations_jacobian_matches_finite_differences(stretch_data, extra):
     """dx/dtheta = -H^-1 (dg/dtheta + dg/dx_prev dx_prev/dtheta) (and the force columns of the
     load-cell terms) against central differences of the simulated observations."""
-    from ddsim.diagnose.model import simulate
     e = stretch_data.exps[0]
-    st = stretch_data.streams[e.name]
     spec = baseline_spec("stvk").copy(**extra)
     spec.values["stretch_warp"] = np.array([150.0])
+    _jacobian_matches_fd(e, stretch_data.streams[e.name], spec,
+                         lambda i, q: 1e-4 * max(1.0, abs(q[i])) if i >= 5 or extra.get("time_offset") else 1e-4)
+
+
+@pytest.mark.parametrize("extra", [{}, {"friction": 0.5}, {"viscosity": 20.0},
+                                   {"patch": {"amp": 0.5, "center": np.array([0.05, 0.05]), "radius": 0.02}}])
+def test_wang_baseline_observations_jacobian_matches_finite_differences(stretch_data_wang, extra):
+    """The same sensitivities with the Wang tables as the baseline (log table entries)."""
+    data, spec = stretch_data_wang
+    e = data.exps[0]
+    spec = spec.copy(**extra)
+    spec.values["C_uu"] = np.array([60.0, 90.0] + [80.0] * (len(spec.values["C_uu"]) - 2))
+    names = spec.names()
+    _jacobian_matches_fd(e, data.streams[e.name], spec,
+                         lambda i, q: 1e-4 if names[i].startswith("log") else 1e-4 * max(1.0, abs(q[i])))
+
+
+def _jacobian_matches_fd(e, st, spec, step, rel_tol=2e-3):
+    """Every nonzero column of the simulated observations' Jacobian against central differences
+    with step step(i, q) in packed parameter i."""
+    from ddsim.diagnose.model import simulate
     q = spec.pack()
     cache = {}
     sim = simulate(e, st, spec, cache, jacobian=True, tol=1e-11)
-    rel_tol = 2e-3
     for i in range(len(q)):
         if np.abs(sim.J[..., i]).max() < 1e-12:
             continue
-        h = 1e-4 * max(1.0, abs(q[i])) if i >= 5 or extra.get("time_offset") else 1e-4
+        h = step(i, q)
         qp, qm = q.copy(), q.copy()
         qp[i] += h
         qm[i] -= h
@@ -242,34 +260,6 @@ def test_simulated_observations_jacobian_matches_finite_differences(stretch_data
         fd = (fp - fm) / (2 * h)
         err = np.nanmax(np.abs(fd - sim.J[..., i]))
         assert err <= rel_tol * np.nanmax(np.abs(fd)) + 1e-7, (spec.names()[i], err, np.nanmax(np.abs(fd)))
-
-
-@pytest.mark.parametrize("extra", [{}, {"friction": 0.5}, {"viscosity": 20.0},
-                                   {"patch": {"amp": 0.5, "center": np.array([0.05, 0.05]), "radius": 0.02}}])
-def test_wang_baseline_observations_jacobian_matches_finite_differences(stretch_data_wang, extra):
-    """The same sensitivities with the Wang tables as the baseline (log table entries)."""
-    from ddsim.diagnose.model import simulate
-    data, spec = stretch_data_wang
-    e = data.exps[0]
-    st = data.streams[e.name]
-    spec = spec.copy(**extra)
-    spec.values["C_uu"] = np.array([60.0, 90.0] + [80.0] * (len(spec.values["C_uu"]) - 2))
-    q = spec.pack()
-    cache = {}
-    sim = simulate(e, st, spec, cache, jacobian=True, tol=1e-11)
-    names = spec.names()
-    for i in range(len(q)):
-        if np.abs(sim.J[..., i]).max() < 1e-12:
-            continue
-        h = 1e-4 * max(1.0, abs(q[i])) if not names[i].startswith("log") else 1e-4
-        qp, qm = q.copy(), q.copy()
-        qp[i] += h
-        qm[i] -= h
-        fp = simulate(e, st, spec.unpack(qp), dict(cache), jacobian=False, tol=1e-11).pred
-        fm = simulate(e, st, spec.unpack(qm), dict(cache), jacobian=False, tol=1e-11).pred
-        fd = (fp - fm) / (2 * h)
-        err = np.nanmax(np.abs(fd - sim.J[..., i]))
-        assert err <= 2e-3 * np.nanmax(np.abs(fd)) + 1e-7, (names[i], err, np.nanmax(np.abs(fd)))
 
 
 def test_poisson_is_fitted_as_a_ratio_of_the_zero_strain_stiffnesses():
