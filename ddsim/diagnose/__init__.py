@@ -26,8 +26,8 @@ from ddsim.cloth import wang
 from ddsim.diagnose import candidates as cand
 from ddsim.diagnose import model as xmodel
 from ddsim.diagnose.fitting import Data, evaluate, levenberg_marquardt, log, score_statistic
-from ddsim.diagnose.model import (TRIAL_NEWTON_BUDGET, Spec, baseline_spec, patch_field, scaled_model, sigma,
-                                  streams_for)
+from ddsim.diagnose.model import (TRIAL_NEWTON_BUDGET, WANG_TABLE, Spec, baseline_spec, patch_field, scaled_model,
+                                  sigma, streams_for)
 from ddsim.solve import factorize
 
 STAGES = (("stretch", ("stretch_warp", "stretch_weft"), ("stretch",)),
@@ -573,7 +573,6 @@ class Finding:
 
 def _baseline_options(b):
     if b["model"] == "wang":
-        from ddsim.diagnose.model import WANG_TABLE
         return {"table": {**WANG_TABLE, **(b.get("table") or {})}, "linear": False}
     return {"isotropic": b["isotropic"], "bending_isotropic": b["bending_isotropic"], "linear": True}
 
@@ -593,7 +592,7 @@ def diagnose(bundles, cfg=None, progress=True):
         spec = spec.copy(held=tuple(cand.membrane_of(spec)))
         log(f"no membrane test: {', '.join(cand.membrane_of(spec))} held at the baseline's values")
     if spec.base == "wang" and "bend" not in {e.type for e in data.exps}:
-        # 15 bending entries no test sees: left free on stretch tests they ran to their bound (0)
+        # bending entries no test sees: left free on stretch tests they ran to their bound (0)
         # (the shear entries are not held: the stretch tests' clamps shear the strip, C_ss matters)
         untested = [c for c in spec.curves if c.startswith("bend_")]
         if untested:
