@@ -85,8 +85,7 @@ class ClothModel:
 
     def reweighted(self, fn) -> "ClothModel":
         """The model with every element's weight times fn(uv centres of the elements (n, 2)) (n,)."""
-        terms = [replace(t, weight=t.weight * fn(self.mesh.uv[t.elems].mean(1))) if t.curve in CURVES else t
-                 for t in self.terms]
+        terms = [replace(t, weight=t.weight * fn(self.mesh.uv[t.elems].mean(1))) for t in self.terms]
         return ClothModel(self.name, self.mesh, terms, self.curves, self.values, self.warp_angle, self._pattern)
 
     def _csr_pattern(self, groups):

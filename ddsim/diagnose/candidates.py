@@ -85,9 +85,9 @@ def strain_level(data, spec, ev, curve="stretch_warp"):
         if sim is None:
             continue
         m = scaled_model(e.scene.model, spec)
-        terms = m.membrane_terms() if curve in MEMBRANE else [t for t in m.terms if t.curve == curve]
+        terms = [t for t in (m.membrane_terms() if curve in MEMBRANE else m.terms) if t.curve == curve]
         for x in sim.xs:
-            s = [np.abs(t.measure(x, hessian=False)[0] - t.rest)[t.weight > 0] for t in terms if t.curve == curve]
+            s = [np.abs(t.measure(x, hessian=False)[0] - t.rest)[t.weight > 0] for t in terms]
             if s and len(np.concatenate(s)):
                 levels.append(np.percentile(np.concatenate(s), 90))
     return float(np.max(levels)) if levels else 0.0
