@@ -1,6 +1,7 @@
 """Benchmark of the tetrahedralize stage: fTetWild on the pillow's and the face's rest surfaces
-at the element counts of Bickel et al. 2009 (1,805 and 8,261), two runs each (fTetWild is not
-reproducible, so the second run shows the spread). Prints time, count, quality, checksum.
+at the element counts of Bickel et al. 2009 (1,805 and 8,261), three runs each: seed 0 twice (the
+same checksum: ddsim.fetwild_seed) and seed 1 (the spread over seeds). Prints time, count,
+quality, checksum.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/bench_tetrahedralize.py
 """
@@ -26,16 +27,16 @@ def surface(shape):
 
 
 def main():
-    print(f"{'shape':7} {'target':>6} {'run':>3} {'elements':>8} {'tries':>5} {'seconds':>8} "
+    print(f"{'shape':7} {'target':>6} {'seed':>4} {'elements':>8} {'tries':>5} {'seconds':>8} "
           f"{'min dih':>7} {'rr mean':>7} {'rr min':>6}  checksum")
     for shape, target in (("pillow", 1805), ("face", 8261)):
         xyz, tris = surface(shape)
-        for run in range(2):
+        for seed in (0, 0, 1):
             t0 = time.perf_counter()
-            pts, tets, info = tetrahedralize(xyz, tris, target)
+            pts, tets, info = tetrahedralize(xyz, tris, target, seed=seed)
             dt = time.perf_counter() - t0
             q = quality(pts, tets)
-            print(f"{shape:7} {target:6d} {run:3d} {q['elements']:8d} {len(info['tries']):5d} {dt:8.1f} "
+            print(f"{shape:7} {target:6d} {seed:4d} {q['elements']:8d} {len(info['tries']):5d} {dt:8.1f} "
                   f"{q['min_dihedral_deg']:7.1f} {q['radius_ratio_mean']:7.2f} {q['radius_ratio_min']:6.2f}  "
                   f"{checksum(*canonical(pts, tets))[:12]}", flush=True)
 

@@ -223,6 +223,7 @@ $defs:
           elements: {description: target number of tetrahedra, type: integer, minimum: 50, default: 1805}
           tolerance_rel: {description: accepted relative deviation from elements, type: number, exclusiveMinimum: 0, maximum: 0.5, default: 0.1}
           epsilon_rel: {description: fTetWild envelope, relative to the bounding box diagonal, type: number, exclusiveMinimum: 0, maximum: 0.1, default: 1.0e-3}
+          seed: {description: "fTetWild's seed (ddsim.fetwild_seed: the same surface, config and seed give the same mesh)", type: integer, minimum: 0, default: 0}
       measured:
         description: folder with one bundle subfolder per experiment; relative to the config file
         type: string

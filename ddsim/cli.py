@@ -125,7 +125,7 @@ def parser():
 
     s = sub.add_parser("tetrahedralize", help="tet mesh (fTetWild) of a solid specimen's rest surface, "
                        "with a quality report and a plot")
-    s.add_argument("--tet-config", help="the specimen's tetrahedralize: block as JSON (elements, tolerance_rel, epsilon_rel)")
+    s.add_argument("--tet-config", help="the specimen's tetrahedralize: block as JSON (elements, tolerance_rel, epsilon_rel, seed)")
     s.add_argument("--out", required=True, help="tet mesh to write (.vtu)")
     s.add_argument("--quality", required=True, help="quality report json (dihedral angles, radius ratios, count)")
     s.add_argument("--plot", required=True, help="PNG of the mesh and its quality")

@@ -6,12 +6,11 @@ elements (Bickel et al. 2009 fit the pillow with 1,805 elements and the face wit
 notes ch. 4). The result is put in a canonical order (vertices sorted, tetrahedra positively
 oriented and sorted), so the same mesh always gives the same bytes, and its SHA-256 is kept.
 
-fTetWild itself is not deterministic (wildmeshing/fTetWild issue #72): with one thread, fixed
-parameters, address-space randomisation off and a fixed hash seed, two runs on the same
-surface still give different meshes (a few % apart in element count). So the stage's output
-is reproducible only to within the stated tolerances (element count within tolerance_rel,
-same volume within the envelope, same quality bounds), and the quality report records the
-checksum of the mesh it wrote so a rerun's difference is visible. See docs/tissue.md.
+fTetWild itself is not deterministic (wildmeshing/fTetWild issue #72): it seeds its shuffles
+from std::random_device. ddsim.fetwild_seed gives it the seed of the tetrahedralize: block
+instead, and each run happens in a forked child, so the same surface and config give the same
+bytes; the quality report says whether this build could be seeded (`reproducible`) and records
+the mesh's checksum. See docs/tissue.md.
 """
 from __future__ import annotations
 
@@ -26,8 +25,8 @@ import numpy as np
 
 MIN_DIHEDRAL_DEG = 1.0          # below this a tetrahedron is a sliver the FEM cannot use
 MAX_TRIES = 8
-# a run is accepted only at these (the stated bounds of the stage): fTetWild's optimization is not
-# deterministic, one run in several at the same length comes out with a radius-ratio mean ~0.55
+# a run is accepted only at these (the stated bounds of the stage): one run in several comes out of
+# fTetWild's optimization with a radius-ratio mean ~0.55, and is redone at a slightly longer edge
 QUALITY_BOUNDS = {"min_dihedral_deg": 5.0, "radius_ratio_mean": 0.6}
 
 
@@ -124,9 +123,44 @@ def enclosed_volume(xyz: np.ndarray, tris: np.ndarray) -> float:
     return float(np.einsum("ni,ni->n", a, np.cross(b, c)).sum() / 6.0)
 
 
-def fetwild(xyz, tris, edge_length, epsilon_rel, coarsen=False):
-    """One fTetWild run with fixed parameters on one thread; returns oriented (points, tets)."""
+def in_child(fn, *args):
+    """fn(*args) in a forked child: its result (or exception) comes back pickled, and what fn does
+    to the process (fTetWild's static state, a crash) stays in the child."""
+    import pickle
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:                                     # the child: never returns
+        code = 0
+        try:
+            os.close(r)
+            try:
+                payload = pickle.dumps((True, fn(*args)))
+            except BaseException as e:               # noqa: BLE001 - handed to the parent
+                payload = pickle.dumps((False, e))
+            with os.fdopen(w, "wb") as f:
+                f.write(payload)
+        except BaseException:                        # noqa: BLE001
+            code = 1
+        finally:
+            os._exit(code)
+    os.close(w)
+    with os.fdopen(r, "rb") as f:
+        payload = f.read()
+    _, status = os.waitpid(pid, 0)
+    if not payload:
+        raise RuntimeError(f"{getattr(fn, '__name__', fn)} died in its child process "
+                           f"(wait status {status}, signal {os.WTERMSIG(status) if os.WIFSIGNALED(status) else 0})")
+    ok, value = pickle.loads(payload)
+    if not ok:
+        raise value
+    return value
+
+
+def _fetwild_here(xyz, tris, edge_length, epsilon_rel, coarsen, seed):
     import pytetwild
+
+    from ddsim import fetwild_seed
+    fetwild_seed.seed(seed)
     cwd = os.getcwd()
     # fTetWild leaves __tracked_surface.stl in the working directory: keep it out of the repo
     with tempfile.TemporaryDirectory(prefix="ddsim-ftetwild-") as tmp:
@@ -138,12 +172,18 @@ def fetwild(xyz, tris, edge_length, epsilon_rel, coarsen=False):
                                                  stop_energy=10.0, num_opt_iter=80, coarsen=bool(coarsen))
         finally:
             os.chdir(cwd)
-    pts = np.asarray(pts, np.float64)
-    return pts, orient(pts, np.asarray(tets, np.int64))
+    return np.asarray(pts, np.float64), np.asarray(tets, np.int64)
+
+
+def fetwild(xyz, tris, edge_length, epsilon_rel, coarsen=False, seed=0):
+    """One seeded fTetWild run with fixed parameters on one thread, in a forked child so that every
+    run starts from the same library state (fetwild_seed); returns oriented (points, tets)."""
+    pts, tets = in_child(_fetwild_here, xyz, tris, edge_length, epsilon_rel, coarsen, seed)
+    return pts, orient(pts, tets)
 
 
 def tetrahedralize(xyz: np.ndarray, tris: np.ndarray, elements: int, tolerance_rel: float = 0.1,
-                   epsilon_rel: float = 1e-3, mesher=fetwild, max_tries: int = MAX_TRIES):
+                   epsilon_rel: float = 1e-3, mesher=fetwild, max_tries: int = MAX_TRIES, seed: int = 0):
     """(points, tets, info): a tet mesh of the closed surface (xyz, tris) with about `elements`
     tetrahedra. The ideal edge length starts from the volume (a regular tetrahedron of edge L
     has volume L^3 / (6 sqrt 2)) and is rescaled by (n / elements)^(1/3) after each run until
@@ -159,7 +199,7 @@ def tetrahedralize(xyz: np.ndarray, tris: np.ndarray, elements: int, tolerance_r
     tries, best = [], None
     for _ in range(max_tries):
         t0 = time.perf_counter()
-        pts, tets = mesher(xyz, tris, L, epsilon_rel, coarsen)
+        pts, tets = mesher(xyz, tris, L, epsilon_rel, coarsen, seed=seed)
         n = len(tets)
         tries.append({"edge_length_m": float(L), "coarsen": coarsen, "elements": int(n),
                       "seconds": round(time.perf_counter() - t0, 3)})
@@ -196,7 +236,8 @@ def tetrahedralize(xyz: np.ndarray, tris: np.ndarray, elements: int, tolerance_r
     info = {"target_elements": int(elements), "tolerance_rel": float(tolerance_rel),
             "within_tolerance": bool(abs(len(tets) - elements) <= tolerance_rel * elements),
             "quality_ok": not rank[0], "quality_bounds": dict(QUALITY_BOUNDS),
-            "edge_length_m": float(L), "coarsen": bool(coarsen), "epsilon_rel": float(epsilon_rel), "tries": tries,
+            "edge_length_m": float(L), "coarsen": bool(coarsen), "epsilon_rel": float(epsilon_rel), "seed": int(seed),
+            "tries": tries,
             "surface_volume_m3": vol}
     return pts, tets, info
 
@@ -217,17 +258,22 @@ def rest_surface(bundles) -> tuple[np.ndarray, np.ndarray]:
 
 def run(bundle_paths, cfg: dict, out, quality_path, plot_path) -> dict:
     """The stage: read the bundles, mesh their rest surface, write tet.vtu, the report and the plot."""
+    import pytetwild
+
+    from ddsim import fetwild_seed
     from ddsim.io import read_bundle, read_tet, write_tet
     from ddsim.io.atomic import atomic_write_json
-    import pytetwild
     bundles = [read_bundle(p) for p in bundle_paths]
     kinds = {b.specimen["kind"] for b in bundles}
     if kinds != {"solid"}:
         raise ValueError(f"{bundle_paths[0]}: specimen.kind: {sorted(kinds)}; tetrahedralize needs solid bundles")
     xyz, tris = rest_surface(bundles)
+    unseeded = fetwild_seed.check()
+    if unseeded:
+        log(f"fTetWild cannot be seeded ({unseeded}): a rerun gives a different mesh")
     t0 = time.perf_counter()
     pts, tets, info = tetrahedralize(xyz, tris, int(cfg.get("elements", 1805)), float(cfg.get("tolerance_rel", 0.1)),
-                                     float(cfg.get("epsilon_rel", 1e-3)))
+                                     float(cfg.get("epsilon_rel", 1e-3)), seed=int(cfg.get("seed", 0)))
     write_tet(out, pts, tets)
     m = read_tet(out)                        # what the fitter will read
     q = quality(m.points, m.tets)
@@ -235,8 +281,9 @@ def run(bundle_paths, cfg: dict, out, quality_path, plot_path) -> dict:
         raise ValueError(f"{out}: Cells: a tetrahedron has a dihedral angle of {q['min_dihedral_deg']:.3g} deg "
                          f"(< {MIN_DIHEDRAL_DEG} deg)")
     report = {"format": "ddsim.tet_quality", "version": 1, "specimen": bundles[0].specimen["name"],
-              **q, **info, "checksum_sha256": checksum(m.points, m.tets), "reproducible": False,
-              "mesher": f"pytetwild {getattr(pytetwild, '__version__', '?')} (fTetWild), 1 thread",
+              **q, **info, "checksum_sha256": checksum(m.points, m.tets), "reproducible": unseeded is None,
+              "mesher": f"pytetwild {getattr(pytetwild, '__version__', '?')} (fTetWild), 1 thread, "
+                        + ("seeded" if unseeded is None else f"not seeded: {unseeded}"),
               "seconds": round(time.perf_counter() - t0, 3)}
     atomic_write_json(quality_path, report)
     tet_plot(plot_path, m.points, m.tets, q, report["specimen"])

@@ -1,7 +1,8 @@
 """Stage tetrahedralize: tet quality measures, canonical order and checksum, the edge-length
-search, fTetWild on a closed surface (quality bounds, volume, element count, reruns), the
-tet.vtu reader/writer, and the CLI on solid bundles."""
+search, fTetWild on a closed surface (quality bounds, volume, element count, seeded reruns), the
+tet.vtu reader/writer, and the CLI on solid bundles (a rerun writes the same bytes)."""
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -9,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ddsim import fetwild_seed
 from ddsim import tetrahedralize as tz
 from ddsim.io import TetError, read_tet, write_bundle, write_tet
 from ddsim.io.bundle import Bundle, Markers, Probe, Support
@@ -61,7 +63,7 @@ def test_edge_length_search_reaches_the_target():
     xyz, tris = box(2)
     calls = []
 
-    def mesher(x, t, L, eps, coarsen):
+    def mesher(x, t, L, eps, coarsen, seed=0):
         calls.append(L)
         n = int(round(0.5 * tz.enclosed_volume(x, t) * 6 * np.sqrt(2) / L ** 3))
         pts = np.vstack([REGULAR + [i * 0.03, 0, 0] for i in range(n)])
@@ -91,14 +93,39 @@ def test_fetwild_mesh_quality_volume_and_count(meshed):
         np.testing.assert_allclose(hi, xyz.max(axis=0), atol=2e-4)
 
 
-def test_fetwild_reruns(meshed):
-    """fTetWild is not bytewise reproducible (its issue #72). Either two runs agree to the byte,
-    or (as found with pytetwild 0.4.2) they differ but stay within the stated tolerances."""
-    _, _, (a, b) = meshed
-    same = tz.checksum(*a[:2]) == tz.checksum(*b[:2])
-    if not same:
-        assert abs(len(a[1]) - len(b[1])) <= 0.3 * 1805
-        np.testing.assert_allclose(tz.volumes(*a[:2]).sum(), tz.volumes(*b[:2]).sum(), rtol=2e-3)
+def test_fetwild_reruns_give_the_same_bytes_and_the_seed_matters(meshed):
+    """fTetWild seeds itself from std::random_device (its issue #72); seeded, and in a forked child,
+    two runs in one process (after other fTetWild runs) give the same bytes, another seed another mesh."""
+    assert fetwild_seed.check() is None          # this build (pytetwild 0.4.2) can be seeded
+    xyz, tris, (a, b) = meshed
+    assert tz.checksum(*a[:2]) == tz.checksum(*b[:2])
+    untimed = [[{k: v for k, v in t.items() if k != "seconds"} for t in r[2]["tries"]] for r in (a, b)]
+    assert untimed[0] == untimed[1]
+    info = a[2]
+    same = tz.canonical(*tz.fetwild(xyz, tris, info["edge_length_m"], info["epsilon_rel"], info["coarsen"], seed=0))
+    other = tz.canonical(*tz.fetwild(xyz, tris, info["edge_length_m"], info["epsilon_rel"], info["coarsen"], seed=1))
+    assert tz.checksum(*same) == tz.checksum(*a[:2])
+    assert tz.checksum(*other) != tz.checksum(*a[:2])
+    np.testing.assert_allclose(tz.volumes(*other).sum(), tz.volumes(*a[:2]).sum(), rtol=2e-3)
+
+
+def _raises():
+    raise KeyError("from the child")
+
+
+def _segfaults():
+    import faulthandler
+    import signal
+    faulthandler.disable()          # pytest's traceback of the child's crash is noise here
+    os.kill(os.getpid(), signal.SIGSEGV)
+
+
+def test_a_child_run_hands_back_results_errors_and_crashes():
+    assert tz.in_child(np.arange, 3).tolist() == [0, 1, 2]
+    with pytest.raises(KeyError, match="from the child"):
+        tz.in_child(_raises)
+    with pytest.raises(RuntimeError, match="_segfaults died in its child process .*signal 11"):
+        tz.in_child(_segfaults)
 
 
 def test_tet_file_round_trip_and_pyvista(tmp_path, meshed):
@@ -163,15 +190,20 @@ def test_cli_on_solid_bundles(tmp_path):
     cmd = [sys.executable, "-m", "ddsim", "tetrahedralize", "--tet-config", json.dumps({"elements": 1805, "tolerance_rel": 0.25}),
            "--out", str(out / "tet.vtu"), "--quality", str(out / "tet.quality.json"),
            "--plot", str(out / "plots" / "tet.png"), str(tmp_path / "poke_01"), str(tmp_path / "poke_02")]
-    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path,
-                          env={"OMP_NUM_THREADS": "1", "PATH": "", "PYTHONPATH": str(Path(tz.__file__).parents[1])})
+    env = {"OMP_NUM_THREADS": "1", "PATH": "", "PYTHONPATH": str(Path(tz.__file__).parents[1])}
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, env=env)
     assert proc.returncode == 0, proc.stderr
     assert not list(tmp_path.glob("*.stl"))           # fTetWild's scratch file stays out of the cwd
     report = json.loads((out / "tet.quality.json").read_text())
     m = read_tet(out / "tet.vtu")
     assert report["elements"] == len(m.tets) and report["checksum_sha256"] == tz.checksum(m.points, m.tets)
-    assert report["reproducible"] is False and report["min_dihedral_deg"] > 5
+    assert report["reproducible"] is True and report["seed"] == 0 and report["min_dihedral_deg"] > 5
     assert (out / "plots" / "tet.png").stat().st_size > 10_000
+    first = (out / "tet.vtu").read_bytes()
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert (out / "tet.vtu").read_bytes() == first          # the stage rerun: the same mesh
+    assert json.loads((out / "tet.quality.json").read_text())["checksum_sha256"] == report["checksum_sha256"]
     # bundles with different rest surfaces are refused, naming the field
     write_bundle(tmp_path / "poke_03", solid_bundle(xyz * 1.01, tris, "poke_03"))
     proc = subprocess.run(cmd[:-2] + [str(tmp_path / "poke_01"), str(tmp_path / "poke_03")],

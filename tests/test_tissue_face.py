@@ -74,7 +74,7 @@ def test_face_end_to_end(tmp_path):
     assert v["kind"] == "solid" and v["meta"]["errors_on"] == "markers"
     rows = {(row["model"], row["experiment"]): row for row in v["rows"]}
     for model in ("data_driven", "linear", "neo_hookean"):
-        # fTetWild's mesh differs run to run: the data-driven fixed point may stall on one deep frame
+        # on some meshes (other surfaces or seeds) the data-driven fixed point stalls on one deep frame
         # (seen with frames_per_bundle 1: face_13 frame 2, last step 2 % of the largest displacement)
         unconverged = v["meta"]["unconverged_frames"][model]
         assert len(unconverged) <= (1 if model == "data_driven" else 0), (model, unconverged)

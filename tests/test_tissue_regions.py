@@ -131,14 +131,15 @@ def test_region_intervals_cover_the_truth_on_virtual_rig_data(tmp_path):
     finer than the ~900-tet fit; the foam truth with stiffening and its inclusion of ratio 4, sensor noise), three 30 mm pokes to 2
     and 4 mm each, the inclusion's ellipsoid as the user's region. The truth in the model's terms is
     the truth's small-strain E averaged over the region and over the rest (regions.truth_average).
-    Three seeds cannot measure a 90 % coverage (and fTetWild's mesh differs from run to run), so this
+    Three seeds cannot measure a 90 % coverage, so this
     guards against the old failure - the field-based ratio interval never held the truth - with a
     bound that fails by chance in ~0.5 % of runs at the bench's per-seed rates (both missed 2/20,
     one of them 2/20): at least 2 of the 6 ratio and E_lump intervals hold the truth; and the ratio's
     interval must say something (within a factor 30). bench/bench_tissue.py --coverage 20 is the real
     count. E_rest is not always covered (the foam stiffens between the frames and a coarse world is
-    stiffer than its nominal material: docs/tissue.md, Known limits), so its interval is only held
-    to a band around that bias."""
+    stiffer than its nominal material: docs/tissue.md, Known limits), so its interval is held to
+    that bias instead: its geometric centre within 0.8-1.5 x the truth (seen: 0.97-1.25) and hi/lo
+    below 2.5 (seen: 1.5-1.7; the region_stiffening term's 3.5-4 would fail)."""
     import sys
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bench"))
     from bench_tissue import coverage_dataset
@@ -154,4 +155,4 @@ def test_region_intervals_cover_the_truth_on_virtual_rig_data(tmp_path):
         rest.append((ci[0] / truth, ci[1] / truth))
     assert hits["ratio_lump_to_rest"] + hits["E_lump"] >= 2, hits
     assert max(widths) < 30, widths
-    assert all(0.75 < lo and hi < 1.9 for lo, hi in rest), rest
+    assert all(0.8 < np.sqrt(lo * hi) < 1.5 and hi / lo < 2.5 for lo, hi in rest), rest
