@@ -6,6 +6,10 @@ material (a shipped table such as 11oz-black-denim, or stvk_isotropic).
 
     .venv/bin/python bench/bench_diagnose.py [--causes all|hysteresis,...] [--seeds 3] [--null 10] [--two 3]
         [--baselines stvk,wang] [--truth 11oz-black-denim] [--no-full]
+        [--bend clamp|table_edge] [--bend-world 20] [--bend-divisions 10] [--bend-B 2e-4]
+
+The bending causes and every other null are bend datasets: by default the tests' cantilevers from a
+tilting clamp of a stiff fabric (B 2e-4 N m) on a 20-division world fitted at 10 divisions.
 """
 from __future__ import annotations
 
@@ -33,12 +37,15 @@ from rig.virtual.effects import draw_effect  # noqa: E402
 EXPS = {"stretch_warp": {"type": "stretch", "direction": "warp", "role": "fit"},
         "stretch_weft": {"type": "stretch", "direction": "weft", "role": "fit"},
         "bend_warp": {"type": "bend", "direction": "warp", "role": "fit"},
-        "bend_weft": {"type": "bend", "direction": "weft", "role": "fit"}}
+        "bend_weft": {"type": "bend", "direction": "weft", "role": "fit"},
+        "bend_clamp_warp": {"type": "bend", "direction": "warp", "support": "clamp", "role": "fit"},
+        "bend_clamp_weft": {"type": "bend", "direction": "weft", "support": "clamp", "role": "fit"}}
 BENDING = ("bending_nonlinearity", "bending_anisotropy")
 
 
-def dataset(tmp, seed, effects, names, divisions, truth="stvk_isotropic"):
-    w = {"truth": {"synthetic": truth} if truth == "stvk_isotropic" else {"table": truth},
+def dataset(tmp, seed, effects, names, divisions, truth="stvk_isotropic", bend_B=None):
+    w = {"truth": ({"synthetic": truth} if bend_B is None else {"synthetic": truth, "bend_warp": bend_B, "bend_weft": bend_B})
+         if truth == "stvk_isotropic" else {"table": truth},
          "divisions": divisions, "seed": seed,
          "noise": {"position_m": 3e-4, "force_rel": 0.01, "force_offset_N": 0.005},
          "protocol": {"max_force_N": 1.5, "cycles": 3, "frames_per_ramp": 3, "hold_frames": 3,
@@ -62,7 +69,14 @@ def main():
     ap.add_argument("--baselines", default="stvk", help="comma list of baseline models (stvk, wang, ...)")
     ap.add_argument("--truth", default="stvk_isotropic", help="the world's material: stvk_isotropic or a table")
     ap.add_argument("--no-full", action="store_true", help="skip the timed full diagnosis")
+    ap.add_argument("--bend", default="clamp", choices=["clamp", "table_edge"],
+                    help="the bend tests of the bending causes and bend nulls (clamp: the tests' tilting clamp)")
+    ap.add_argument("--bend-world", type=int, default=20, help="world divisions of the bend datasets")
+    ap.add_argument("--bend-divisions", type=int, default=10, help="fitting grid of the bend datasets")
+    ap.add_argument("--bend-B", type=float, default=2e-4,
+                    help="the stvk_isotropic truth's bending stiffness B (N m) on bend datasets (the tests': 2e-4)")
     a = ap.parse_args()
+    bend_names = ["bend_clamp_warp", "bend_clamp_weft"] if a.bend == "clamp" else ["bend_warp", "bend_weft"]
     bases = [b for b in a.baselines.split(",") if b]
     cfgs = {b: {"divisions": a.divisions, "baseline": {"model": b}} for b in bases}
     with tempfile.TemporaryDirectory() as td:
@@ -89,10 +103,10 @@ def main():
         hits = {(c, b): 0 for c in causes + ["null", "two"] for b in bases}
         secs = {b: [] for b in bases}
 
-        def run(label, bundles):
+        def run(label, bundles, bend=False):
             out = {}
             for b in bases:
-                d, _ = diagnose(bundles, cfgs[b])
+                d, _ = diagnose(bundles, {**cfgs[b], "divisions": a.bend_divisions} if bend else cfgs[b])
                 secs[b].append(d["seconds"])
                 print(f"  {label} from {b}: covers {d['baseline']['covers']}, found "
                       f"{[(f['cause'], round(f['gain'], 2)) for f in d['findings']]}, held-out "
@@ -104,15 +118,20 @@ def main():
         for cause in causes:
             for s in range(a.seeds):
                 eff = draw_effect(cause, 1000 + s)
-                names = ["bend_warp", "bend_weft"] if cause in BENDING else ["stretch_warp", "stretch_weft"]
+                bend = cause in BENDING
+                names = bend_names if bend else ["stretch_warp", "stretch_weft"]
                 docs = run(f"{cause} seed {s} magnitude {eff['magnitude']:.3g}",
-                           dataset(tmp / f"{cause}{s}", 50 + s, [eff], names, a.world, a.truth))
+                           dataset(tmp / f"{cause}{s}", 50 + s, [eff], names, a.bend_world if bend else a.world,
+                                   a.truth, a.bend_B if bend else None), bend)
                 for b, d in docs.items():
                     first = d["findings"][0] if d["findings"] else None
                     hits[(cause, b)] += bool(first and first["cause"] == cause and first["gain"] >= 0.3)
         for s in range(a.null):
-            names = ["stretch_warp", "stretch_weft"] if s % 2 == 0 else ["bend_warp", "bend_weft"]
-            docs = run(f"null seed {s}", dataset(tmp / f"null{s}", 500 + s, [], names, a.world, a.truth))
+            bend = s % 2 == 1
+            names = bend_names if bend else ["stretch_warp", "stretch_weft"]
+            docs = run(f"null seed {s}{' (bend)' if bend else ''}",
+                       dataset(tmp / f"null{s}", 500 + s, [], names, a.bend_world if bend else a.world, a.truth,
+                               a.bend_B if bend else None), bend)
             for b, d in docs.items():
                 hits[("null", b)] += bool(d["findings"])
         for s in range(a.two):

@@ -185,6 +185,7 @@ $defs:
       type: {enum: [stretch, shear, bend, corner_pull]}
       direction: {enum: [warp, weft]}
       variant: {type: integer, minimum: 1}
+      support: {description: "bend: table_edge (pushed over a table edge, the default) or clamp (cantilevered from a clamp that tilts; rig/virtual/protocols.py)", enum: [table_edge, clamp]}
       role: {description: "fit: used to fit; validation: held out", enum: [fit, validation]}
       description: {type: string}
 

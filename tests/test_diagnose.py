@@ -4,7 +4,8 @@ it into the specimen's world: block, which only rig/virtual reads, and runs the 
 Snakemake (one DAG, all specimens, two cores). Each specimen measures the same experiments
 whatever is hidden in it; the diagnosis sees only the bundles.
 
-Small specimens (a 10-division world, a 6-division fit, two load cycles, 10 frames per test); bench/bench_diagnose.py
+Small specimens (a 10-division world, a 6-division fit, two load cycles, 10 frames per test; the
+bending causes on clamped cantilevers, a 20-division world and a 10-division fit); bench/bench_diagnose.py
 runs more seeds and prints the rates."""
 import json
 import os
@@ -26,22 +27,27 @@ SEED = int(os.environ.get("DDSIM_TEST_SEED", "2012"))
 
 MEMBRANE = ["stretch_warp", "stretch_weft"]
 BENDING = ["bend_warp", "bend_weft"]
-# cause -> experiments the specimen measures (a bending cause needs a bending test). The bending
-# diagnoses take several minutes each (table contact at the edge) and do not find their cause yet
-# (WEAK below), so CI runs the membrane and sensor causes; DDSIM_TEST_ALL=1 adds the bending ones.
+# the bending causes are hidden in cantilevers from a tilting clamp (support: clamp) of a stiff
+# fabric, whose bending length (B / w)^(1/3) = 4.7 cm spans several cells, on a 20-division world
+# fitted at 10 divisions: over a table edge, or on the 6-division grid, the in-family bending misfit
+# hides them (docs/diagnose.md, Known limits). Their magnitudes come from their own stream.
+CLAMPED = ["bend_clamp_warp", "bend_clamp_weft"]
+CLAMP_CATALOG = {f"bend_clamp_{d}": {"type": "bend", "direction": d, "support": "clamp", "role": "fit"}
+                 for d in ("warp", "weft")}
+STIFF = {"synthetic": "stvk_isotropic", "bend_warp": 2e-4, "bend_weft": 2e-4}
+BEND_CAUSES = ("bending_nonlinearity", "bending_anisotropy")
+# DDSIM_TEST_ALL=1 makes every other null a table-edge bend specimen
 ALL = os.environ.get("DDSIM_TEST_ALL") == "1"
 CAUSES = {"hysteresis": MEMBRANE, "strain_stiffening": MEMBRANE, "anisotropy": MEMBRANE,
           "poisson_coupling": MEMBRANE, "rate_dependence": MEMBRANE, "heterogeneity": MEMBRANE + ["shear"],
           "force_sensor_offset": MEMBRANE, "time_offset": MEMBRANE}
-if ALL:
-    CAUSES.update({"bending_nonlinearity": BENDING, "bending_anisotropy": BENDING})
 # the issue's null rate: at most 1 of 10 seeded effect-free datasets reports a finding (each takes
 # ~20 s: the screening finds nothing to fit)
 N_NULL = int(os.environ.get("DDSIM_TEST_NULL", "10"))
 # DDSIM_TEST_ONLY=cause,cause (with DDSIM_TEST_NULL=0) runs just those hidden causes, for development
 # (the seeds and magnitudes stay those of the whole run)
 ONLY = [c for c in os.environ.get("DDSIM_TEST_ONLY", "").split(",") if c]
-RUN = [c for c in CAUSES if not ONLY or c in ONLY]
+RUN = [c for c in (*CAUSES, *BEND_CAUSES) if not ONLY or c in ONLY]
 
 
 def world(seed, effects, glitches=(), truth=None):
@@ -77,7 +83,13 @@ def specimens():
         out["wang-hysteresis"] = ({"kind": "cloth", "world": world(500, hyst, truth={"table": "11oz-black-denim"}),
                                    "experiments": MEMBRANE,
                                    "diagnose": {"baseline": {"model": "wang"}, "max_findings": 1}}, hyst)
-    return out, base
+    bend_rng = np.random.default_rng([SEED, 1])
+    for i, cause in enumerate(BEND_CAUSES):
+        eff = draw_effect(cause, int(bend_rng.integers(1 << 30)))
+        if cause in RUN:
+            out[f"hide-{cause}"] = ({"kind": "cloth", "world": {**world(600 + i, [eff], truth=STIFF), "divisions": 20},
+                                     "experiments": CLAMPED, "diagnose": {"divisions": 10}}, [eff])
+    return out, {**base, **CLAMP_CATALOG}
 
 
 def snakemake(workdir, *targets):
@@ -105,9 +117,7 @@ def run(tmp_path_factory):
 
 
 # cause -> reason, for a cause known to fall short (issue 3 stays open)
-WEAK = {c: "the 6-division grid's in-family bending misfit (held-out 1.4-1.7 mm, 15-18x the noise) hides it: "
-           "no candidate gains over 11% (docs/diagnose.md, Known limits)"
-        for c in ("bending_nonlinearity", "bending_anisotropy")}
+WEAK = {}
 
 
 @pytest.mark.slow

@@ -173,6 +173,46 @@ def test_bend_sample_droops_over_the_edge_and_rests_on_the_table(tmp_path):
     assert np.all(np.diff(tip) < 0) and tip[-1] < -0.03       # droops more as it is pushed out
 
 
+def test_clamped_bend_turns_its_clamp_and_keeps_its_edge_straight(tmp_path):
+    """support: clamp: no table; the clamp's measured pose turns by TILTS_DEG about its front line,
+    its edge is a straight mesh row (the rest of the mesh is jittered as before), and the strip
+    droops less as the clamp tilts up."""
+    from rig.virtual import protocols as Pr
+    EXPERIMENTS["clamp_weft"] = {"type": "bend", "direction": "weft", "support": "clamp", "role": "fit"}
+    try:
+        bundle, _ = run(tmp_path, experiment="clamp_weft", noise=QUIET, divisions=10,
+                        truth={"synthetic": "stvk_isotropic", "bend_warp": 2e-4, "bend_weft": 2e-4})
+        noisy, _ = run(tmp_path, "noisy", experiment="clamp_weft", divisions=10,
+                       truth={"synthetic": "stvk_isotropic", "bend_warp": 2e-4, "bend_weft": 2e-4})
+    finally:
+        del EXPERIMENTS["clamp_weft"]
+    assert bundle.supports == [] and [c.name for c in bundle.clips] == ["clamp"] and bundle.cords == []
+    clamp = bundle.clips[0]
+    held = bundle.rest_uv[clamp.vertices, 1]
+    assert held.max() == pytest.approx(Pr.CLAMP_DEPTH, abs=1e-12)
+    edge = np.isclose(bundle.rest_uv[:, 1], Pr.CLAMP_DEPTH, atol=1e-12)
+    assert edge.sum() == 11 and set(np.flatnonzero(edge)) <= set(clamp.vertices)
+    pivot = np.array([-W.SIZE + Pr.CLAMP_DEPTH, 0.0, 0.0])
+    for f, tilt in enumerate(Pr.TILTS_DEG):
+        T = clamp.poses[f]
+        np.testing.assert_allclose(T[:3, :3], W.turn_y(np.radians(tilt)), atol=1e-12)
+        np.testing.assert_allclose(T[:3, :3] @ pivot + T[:3, 3], pivot, atol=1e-12)   # it turns about its front line
+        a = np.degrees(np.arctan2(-noisy.clips[0].poses[f][2, 0], noisy.clips[0].poses[f][0, 0]))
+        assert abs(a - tilt) < 0.5                                       # 0.1 mm over its 50 mm half length: ~0.1 deg
+    x = bundle.tracked.positions
+    free = np.isfinite(x[0, :, 0])
+    assert not free[clamp.vertices].any() and free.sum() == len(free) - len(clamp.vertices)
+    tip = np.array([x[f, free, 2].min() for f in range(len(x))])
+    assert np.all(np.diff(tip) > 0) and tip[0] < -0.05                   # tilting up, the tip rises
+    # the clamp line moves its row only: the other experiments' meshes are those of before
+    uv0, _ = W.jittered_mesh(10, np.random.default_rng(1))
+    uv1, _ = W.jittered_mesh(10, np.random.default_rng(1), lines=[(1, Pr.CLAMP_DEPTH)])
+    moved = np.any(uv0 != uv1, axis=1)
+    assert moved.sum() == 11 and np.allclose(uv1[moved, 1], Pr.CLAMP_DEPTH)
+    with pytest.raises(ValueError, match="experiment.support: 'rail'"):
+        Pr.build({"type": "bend", "support": "rail"}, {}, W.WorldMesh(uv0, _, 0.2), M.load_truth({"synthetic": "stvk_isotropic"}))
+
+
 def test_noise_levels(tmp_path):
     clean, _ = run(tmp_path, "clean", noise=QUIET, divisions=10, cycles=2, frames=3)
     noisy, _ = run(tmp_path, "noisy", noise=NOISE, divisions=10, cycles=2, frames=3)

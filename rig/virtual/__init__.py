@@ -44,9 +44,10 @@ def apply_effects(effects, material, noise, mesh=None, seed: int = 0):
     return fx.wrap_material(material, fx.parse_effects(effects, seed), mesh), noise
 
 
-def world_mesh(world: dict, material, name: str, rng=None) -> WorldMesh:
+def world_mesh(world: dict, material, name: str, rng=None, lines=()) -> WorldMesh:
+    """The world's jittered mesh of experiment `name`; `lines`: straight lines it keeps (jittered_mesh)."""
     rng = rng if rng is not None else streams(world.get("seed", 0), name)[0]
-    uv, tri = jittered_mesh(int(world.get("divisions", 24)), rng)
+    uv, tri = jittered_mesh(int(world.get("divisions", 24)), rng, lines=lines)
     return WorldMesh(uv, tri, material.density)
 
 
@@ -71,7 +72,7 @@ def capture(spec: dict, out_dir, progress=True) -> None:
     material = load_truth(world["truth"])
     fx.parse_glitches(world.get("glitches"))
     rng_mesh, rng_geo, rng_clip, rng_cord, _ = streams(world.get("seed", 0), name)
-    mesh = world_mesh(world, material, name, rng_mesh)
+    mesh = world_mesh(world, material, name, rng_mesh, protocols.straight_lines(exp))
     material, noise_cfg = apply_effects(world.get("effects"), material, dict(world.get("noise", {})),
                                         mesh, world.get("seed", 0))
     proto = protocols.build(exp, world.get("protocol", {}), mesh, material)
@@ -130,9 +131,9 @@ def measure(spec, world, material, mesh, proto, states, noise_cfg, rngs) -> Bund
 
 
 def _poses(scene, states, i, t, sigma, rng):
-    """Measured poses of clip i: a frame's bars rotate, and their tracked pose is off by about
-    sigma over the bar's half length in angle too."""
-    if scene.frame is None:
+    """Measured poses of clip i: a frame's bars and a cantilever's clamp rotate, and their tracked
+    pose is off by about sigma over the bar's half length in angle too."""
+    if scene.frame is None and all(s.R is None for s in states):
         return sensors.clip_poses(t[:, i], sigma, rng)
     R = np.stack([s.R[i] if s.R is not None else np.eye(3) for s in states])
     X = scene.X[scene.clips[i].vertices]

@@ -1,6 +1,6 @@
 """The seven cloth experiments of Miguel et al. 2012 (notes sec. 3.5) as world scenes + load
 schedules: two uniaxial stretches, an approximate picture-frame shear, two cantilever bends
-off a table edge, and two corner pulls for validation.
+off a table edge (or, `support: clamp`, from a tilting clamp), and two corner pulls for validation.
 
 World frame: z up, metres. Material coordinates u (warp), v (weft) in [0, 0.1].
 """
@@ -20,6 +20,8 @@ ROUND_INSET = 0.004              # ...centred this far in from the corner along 
 ROUND_MIN_VERTICES = 3           # a coarse world mesh may have no vertex in the disc
 BAR_MASS, ROUND_MASS = 0.010, 0.003
 OVERHANGS_MM = (10, 20, 35, 50, 65, 80)
+CLAMP_DEPTH = 0.015              # m, the clamp of a clamped bend test grips this deep (its edge a straight mesh row)
+TILTS_DEG = (45, 15, -15, -30)    # the clamp's tilt below the horizontal, per frame (negative: up)
 PULL_PULLEY = np.array([0.0, 0.0, -0.6])
 FRAME_BARS = ("upper_right", "lower_right", "lower_left", "upper_left")   # bar i: pin i -> pin i+1
 FRAME_CORNERS = np.array([[0.0, 0.0], [SIZE, 0.0], [SIZE, SIZE], [0.0, SIZE]])   # pins (u, v)
@@ -175,7 +177,17 @@ def shear(mesh, material, direction, P):
     return scene, _loads(Ts[:, None], 4), labels, []
 
 
-def bend(mesh, material, direction, P):
+def bend(mesh, material, direction, P, support="table_edge"):
+    """A cantilever bend (notes sec. 3.5). table_edge: a bar pushes the sample flat over a table
+    edge in OVERHANGS_MM steps, so that it droops under its own weight. clamp: the sample's trailing
+    CLAMP_DEPTH strip is held in a clamp that tilts about its front line by TILTS_DEG, the rest of
+    it cantilevered with no table: no contact, and the clamp line is a vertex row of every mesh,
+    while the tilt sweeps the curvature at the clamp (for a long strip, ~ sin of half the angle
+    between the clamp and the vertical)."""
+    if support == "clamp":
+        return clamped(mesh, material, direction)
+    if support != "table_edge":
+        raise ValueError(f"experiment.support: {support!r}, expected table_edge or clamp")
     uv = mesh.uv
     axis = 0 if direction == "warp" else 1
     clips = [bar("pusher", uv, axis, False, True)]
@@ -186,6 +198,25 @@ def bend(mesh, material, direction, P):
              "edge_point": np.zeros(3), "edge_normal": np.array([1.0, 0.0, 0.0])}
     scene = Scene(mesh, material, flat(uv, direction), clips, [], table=True)
     return scene, _loads(np.zeros((len(over), 0)), 1, dirichlet), ["load"] * len(over), [table]
+
+
+def straight_lines(experiment: dict) -> list[tuple[int, float]]:
+    """(axis, coordinate) of the lines the world mesh of `experiment` must keep straight: the edge
+    of a clamped bend's clamp (a row of a jittered mesh would make it jagged)."""
+    if experiment.get("type") == "bend" and experiment.get("support") == "clamp":
+        return [(0 if experiment.get("direction", "warp") == "warp" else 1, CLAMP_DEPTH)]
+    return []
+
+
+def clamped(mesh, material, direction):
+    uv = mesh.uv
+    axis = 0 if direction == "warp" else 1
+    X = flat(uv, direction)
+    pivot = np.array([-SIZE + CLAMP_DEPTH, 0.0, 0.0])
+    clamp = ClipBody("clamp", np.flatnonzero(uv[:, axis] <= CLAMP_DEPTH + 1e-12), "bar", BAR_MASS, True, pivot)
+    turns = np.radians(TILTS_DEG)
+    loads = [Load(np.zeros(0), np.zeros((1, 3)), 1.0, turn=np.array([a])) for a in turns]
+    return Scene(mesh, material, X, [clamp], []), loads, ["load"] * len(turns), []
 
 
 def corner_pull(mesh, material, variant, P):
@@ -227,7 +258,7 @@ def build(experiment: dict, protocol: dict, mesh: WorldMesh, material) -> Protoc
     elif kind == "shear":
         parts = shear(mesh, material, direction, P)
     elif kind == "bend":
-        parts = bend(mesh, material, direction, P)
+        parts = bend(mesh, material, direction, P, experiment.get("support", "table_edge"))
     elif kind == "corner_pull":
         parts = corner_pull(mesh, material, int(experiment.get("variant", 1)), P)
     else:

@@ -41,9 +41,11 @@ class _Converged(Exception):
 
 # --- mesh ---------------------------------------------------------------------------
 
-def jittered_mesh(divisions: int, rng: np.random.Generator, size: float = SIZE):
+def jittered_mesh(divisions: int, rng: np.random.Generator, size: float = SIZE, lines=()):
     """(uv, triangles): a divisions x divisions grid, vertices jittered by up to 1/4 cell
-    (boundary vertices only along their edge), Delaunay-triangulated, counter-clockwise."""
+    (boundary vertices only along their edge), Delaunay-triangulated, counter-clockwise. Each
+    (axis, coordinate) of `lines` (a clamp's edge, which is straight on the rig) moves the grid row
+    nearest it onto it, unjittered across it (the other vertices' jitter is unchanged)."""
     n = int(divisions)
     h = size / n
     g = np.linspace(0.0, size, n + 1)
@@ -51,6 +53,11 @@ def jittered_mesh(divisions: int, rng: np.random.Generator, size: float = SIZE):
     jitter = rng.uniform(-0.25, 0.25, uv.shape) * h
     on_edge = (uv == 0.0) | (uv == size)          # exact: linspace hits both ends
     jitter[on_edge] = 0.0
+    for axis, c in lines:
+        if not 0.0 < c < size:
+            raise WorldError(f"jittered mesh: line {c!r} m is not inside the sample (0, {size}) m")
+        row = np.isclose(uv[:, axis], g[int(round(c / h))], rtol=0.0, atol=1e-12)
+        uv[row, axis], jitter[row, axis] = c, 0.0
     uv = uv + jitter
     tri = Delaunay(uv).simplices.astype(np.int64)
     a, b, c = uv[tri[:, 0]], uv[tri[:, 1]], uv[tri[:, 2]]
@@ -198,16 +205,24 @@ def positive_definite(H) -> bool:
     return bool(np.all(lu.U.diagonal() > 0))
 
 
+def turn_y(angle: float) -> np.ndarray:
+    """Rotation by `angle` (rad) about +y (x toward -z for a positive angle: a clamp tilting down)."""
+    c, s_ = np.cos(angle), np.sin(angle)
+    return np.array([[c, 0.0, s_], [0.0, 1.0, 0.0], [-s_, 0.0, c]])
+
+
 # --- the scene: mesh placement, clips, cords, table -----------------------------------
 
 @dataclass
 class ClipBody:
-    """A rigid clip that translates (no rotation) and clamps `vertices`."""
+    """A rigid clip that clamps `vertices` and translates; a fixed clip with a `pivot` also turns
+    about the y axis through that rest point (Load.turn: the clamp of a cantilever bend test)."""
     name: str
     vertices: np.ndarray
     shape: str
     mass: float
     fixed: bool                 # Dirichlet: its translation is prescribed every frame
+    pivot: np.ndarray | None = None
 
 
 @dataclass
@@ -220,17 +235,23 @@ class CordSpec:
 
 @dataclass
 class Load:
-    """What a frame prescribes: cord tensions (N), translations of the fixed clips (m), gravity scale."""
+    """What a frame prescribes: cord tensions (N), translations of the fixed clips (m), gravity
+    scale, and the turn (rad, about +y through ClipBody.pivot) of fixed clips with a pivot."""
     tension: np.ndarray
     dirichlet: np.ndarray       # (n_clips, 3), used for fixed clips only
     gravity: float = 1.0
     time: float = 0.0           # s, when the rig applies it (rate effects integrate between loads)
+    turn: np.ndarray | None = None   # (n_clips,), used for fixed clips with a pivot only
 
     def lerp(self, other: "Load", t: float) -> "Load":
+        turn = None
+        if self.turn is not None or other.turn is not None:
+            a, b = (np.zeros(len(self.dirichlet)) if x is None else x for x in (self.turn, other.turn))
+            turn = (1 - t) * a + t * b
         return Load((1 - t) * self.tension + t * other.tension,
                     (1 - t) * self.dirichlet + t * other.dirichlet,
                     (1 - t) * self.gravity + t * other.gravity,
-                    (1 - t) * self.time + t * other.time)
+                    (1 - t) * self.time + t * other.time, turn)
 
 
 @dataclass
@@ -342,26 +363,40 @@ class Solver:
         b = self.clip_base[c]
         return d[b:b + 3] if b >= 0 else np.zeros(3)
 
+    def fixed_pose(self, c: int, load: Load) -> tuple[np.ndarray, np.ndarray]:
+        """(R, t) of fixed clip c under `load`: x = R X + t for its rest vertices X."""
+        clip = self.scene.clips[c]
+        if clip.pivot is None or load.turn is None:
+            return np.eye(3), load.dirichlet[c].copy()
+        R = turn_y(load.turn[c])
+        return R, clip.pivot + load.dirichlet[c] - R @ clip.pivot
+
     def reference(self, state: State, load_from: Load, load_to: Load) -> State:
         """Warm start for load_to: fixed clips at their new pose; if they all moved by the same
-        translation, everything else is carried along (the bend pusher) as a predictor."""
+        rigid motion, everything else is carried along (the bend pusher, the cantilever's clamp)
+        as a predictor."""
         scene = self.scene
         t = state.t.copy()
         x = state.x.copy()
         fixed = [c for c, clip in enumerate(scene.clips) if clip.fixed]
-        shift = np.zeros(3)
-        if fixed:
-            moves = load_to.dirichlet[fixed] - load_from.dirichlet[fixed]
-            if np.allclose(moves, moves[0], atol=1e-15):
-                shift = moves[0]
-        x += shift
-        for c in self.free_c:
-            t[c] += shift
+        turns = load_to.turn is not None and any(scene.clips[c].pivot is not None for c in fixed)
+        R = np.repeat(np.eye(3)[None], len(scene.clips), axis=0)
+        old, new = {}, {}
         for c in fixed:
-            t[c] = load_to.dirichlet[c]
+            old[c], new[c] = self.fixed_pose(c, load_from), self.fixed_pose(c, load_to)
+            R[c], t[c] = new[c]
+        if fixed:
+            # the rigid map from each fixed clip's old pose to its new one: y = A x + b
+            maps = [(new[c][0] @ old[c][0].T, new[c][1] - new[c][0] @ old[c][0].T @ old[c][1]) for c in fixed]
+            A, b = maps[0]
+            if all(np.allclose(A, a, atol=1e-15) and np.allclose(b, bb, atol=1e-15) for a, bb in maps):
+                if np.allclose(A, np.eye(3), atol=1e-15) or not self.free_c:
+                    x = x @ A.T + b
+                    for c in self.free_c:
+                        t[c] += b
         for c, clip in enumerate(scene.clips):
-            x[clip.vertices] = scene.X[clip.vertices] + t[c]
-        return replace(state, x=x, t=t)
+            x[clip.vertices] = scene.X[clip.vertices] @ R[c].T + t[c]
+        return replace(state, x=x, t=t, R=R if turns else state.R)
 
     def force_scale(self, load: Load) -> float:
         free_mass = self.scene.mesh.mass[self.vertex_base >= 0].sum() + self.mass_clip[self.free_c].sum()
