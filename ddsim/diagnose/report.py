@@ -72,26 +72,30 @@ def residual_plots(plots_dir, specimen, ctx):
     fig.suptitle(f"{specimen}: what the baseline gets wrong")
     names.append(_save(fig, Path(plots_dir) / "diagnose_residuals.png"))
 
-    # residual map: mean error per observed point at its place on the specimen
-    fig, axes = plt.subplots(1, 2, figsize=(11, 5))
-    for ax, ev, title in ((axes[0], b_ev, "baseline"), (axes[1], f_ev, "final model")):
-        pts, vals = [], []
-        for e in data.exps:
-            if e.type not in ("stretch", "shear"):
-                continue
-            d = np.nanmean(np.linalg.norm(ev.per_exp[e.name], axis=-1), axis=0) * 1e3
-            uv = e.scene.model.mesh.uv
-            P = e.S @ uv
-            pts.append(P), vals.append(d)
-        if pts:
-            P, V = np.concatenate(pts), np.concatenate(vals)
-            sc = ax.scatter(P[:, 0] * 1e3, P[:, 1] * 1e3, c=V, s=14, cmap="viridis")
-            fig.colorbar(sc, ax=ax, label="mean residual (mm)")
-        spec = ctx["spec"]
-        if spec.patch is not None and title == "final model":
-            c, r = np.asarray(spec.patch["center"]) * 1e3, spec.patch["radius"] * 1e3
-            ax.add_patch(plt.Circle(c, r, fill=False, color="r", lw=2))
-        ax.set(xlabel="u (mm)", ylabel="v (mm)", title=f"{title}: residual map (stretch, shear)", aspect="equal")
+    # residual map: mean error per observed point at its place on the specimen, one row per kind of
+    # test (a bend test's errors are of another size than a stretch's: each row has its own scale)
+    groups = [(label, kinds) for label, kinds in (("stretch, shear", ("stretch", "shear")), ("bend", ("bend",)))
+              if any(e.type in kinds for e in data.exps)] or [("stretch, shear", ("stretch", "shear"))]
+    fig, axes = plt.subplots(len(groups), 2, figsize=(11, 5 * len(groups)), squeeze=False)
+    spec = ctx["spec"]
+    for row, (label, kinds) in zip(axes, groups):
+        maps = []
+        for ev in (b_ev, f_ev):
+            pts, vals = [], []
+            for e in data.exps:
+                if e.type in kinds:
+                    pts.append(e.S @ e.scene.model.mesh.uv)
+                    vals.append(np.nanmean(np.linalg.norm(ev.per_exp[e.name], axis=-1), axis=0) * 1e3)
+            maps.append((np.concatenate(pts), np.concatenate(vals)) if pts else None)
+        top = max((np.nanmax(m[1]) for m in maps if m is not None), default=1.0)
+        for ax, m, title in zip(row, maps, ("baseline", "final model")):
+            if m is not None:
+                sc = ax.scatter(m[0][:, 0] * 1e3, m[0][:, 1] * 1e3, c=m[1], s=14, cmap="viridis", vmin=0.0, vmax=top)
+                fig.colorbar(sc, ax=ax, label="mean residual (mm)")
+            if spec.patch is not None and title == "final model":
+                c, r = np.asarray(spec.patch["center"]) * 1e3, spec.patch["radius"] * 1e3
+                ax.add_patch(plt.Circle(c, r, fill=False, color="r", lw=2))
+            ax.set(xlabel="u (mm)", ylabel="v (mm)", title=f"{title}: residual map ({label})", aspect="equal")
     names.append(_save(fig, Path(plots_dir) / "diagnose_residual_map.png"))
 
     # loading and unloading branches beside the simulated curves (stretch)
