@@ -114,6 +114,7 @@ specimens:
       noise: {position_m: 3.0e-4, force_rel: 0.02, force_offset_N: 0.01, reading_counts: 2.0, miss_rate: 0.03, tilt_rad: 0.02}
       effects: []
     tetrahedralize: {elements: 1805, epsilon_rel: 5.0e-3, tolerance_rel: 0.3}
-    # diagnose: {}   # the solid diagnosis (docs/diagnose.md, "Solid specimens"); not on by default: its
-    #                # CPU time on these six pokes (three depths to 9 mm) is not measured yet (20-90 s CPU
-    #                # on five pokes of 1,500 elements); the truth here has both stiffening and an inclusion
+    # the solid diagnosis (docs/diagnose.md, "Solid specimens"): 37 s CPU on these six pokes; the
+    # truth has both stiffening and an inclusion, it names strain_stiffening (gain 25%) and misses
+    # the inclusion (2%): six pokes do not cover it (the tests use a 3 x 3 grid of nine)
+    diagnose: {}
