@@ -126,7 +126,7 @@ def enclosed_volume(xyz: np.ndarray, tris: np.ndarray) -> float:
 def in_child(fn, *args):
     """fn(*args) in a forked child: its result (or exception) comes back pickled, and what fn does
     to the process (fTetWild's static state, a crash) stays in the child."""
-    import pickle
+    import pickle              # only over a pipe to our own fork: nothing is stored, nothing foreign read
     r, w = os.pipe()
     pid = os.fork()
     if pid == 0:                                     # the child: never returns
