@@ -14,6 +14,7 @@ Nothing outside pytetwild's module changes. A build without that slot (or whose 
 from __future__ import annotations
 
 import ctypes
+import functools
 import os
 import struct
 
@@ -70,8 +71,10 @@ def _next(this) -> int:
     return (z ^ (z >> 31)) & 0xFFFFFFFF
 
 
+@functools.cache
 def _locate():
-    """(address of the random_device slot, Random::next's guard) in pytetwild's module, or why not."""
+    """(address of the random_device slot, Random::next's guard) in pytetwild's module, or why not.
+    Cached: reading the 8 MB module takes ~0.2 s, and a forked child inherits the answer."""
     import pytetwild.PyfTetWildWrapper as wrapper
     so = wrapper.__file__
     name = os.path.basename(so)

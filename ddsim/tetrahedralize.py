@@ -23,6 +23,8 @@ import time
 
 import numpy as np
 
+from ddsim import fetwild_seed
+
 MIN_DIHEDRAL_DEG = 1.0          # below this a tetrahedron is a sliver the FEM cannot use
 MAX_TRIES = 8
 # a run is accepted only at these (the stated bounds of the stage): one run in several comes out of
@@ -158,8 +160,6 @@ def in_child(fn, *args):
 
 def _fetwild_here(xyz, tris, edge_length, epsilon_rel, coarsen, seed):
     import pytetwild
-
-    from ddsim import fetwild_seed
     fetwild_seed.seed(seed)
     cwd = os.getcwd()
     # fTetWild leaves __tracked_surface.stl in the working directory: keep it out of the repo
@@ -178,6 +178,7 @@ def _fetwild_here(xyz, tris, edge_length, epsilon_rel, coarsen, seed):
 def fetwild(xyz, tris, edge_length, epsilon_rel, coarsen=False, seed=0):
     """One seeded fTetWild run with fixed parameters on one thread, in a forked child so that every
     run starts from the same library state (fetwild_seed); returns oriented (points, tets)."""
+    fetwild_seed.check()          # finds the slot here, once: the children inherit it
     pts, tets = in_child(_fetwild_here, xyz, tris, edge_length, epsilon_rel, coarsen, seed)
     return pts, orient(pts, tets)
 
@@ -260,7 +261,6 @@ def run(bundle_paths, cfg: dict, out, quality_path, plot_path) -> dict:
     """The stage: read the bundles, mesh their rest surface, write tet.vtu, the report and the plot."""
     import pytetwild
 
-    from ddsim import fetwild_seed
     from ddsim.io import read_bundle, read_tet, write_tet
     from ddsim.io.atomic import atomic_write_json
     bundles = [read_bundle(p) for p in bundle_paths]

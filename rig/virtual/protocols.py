@@ -70,10 +70,10 @@ def edge_vertices(uv: np.ndarray, a, b) -> np.ndarray:
     return np.flatnonzero((off <= 1e-12) & (t >= -1e-12) & (t < 1.0 - 1e-9))
 
 
-def bar_vertices(uv: np.ndarray, axis: int, far: bool) -> np.ndarray:
-    """Vertices of the strip BAR_DEPTH deep along the edge uv[axis] = 0 (or = SIZE if far)."""
+def bar_vertices(uv: np.ndarray, axis: int, far: bool, depth: float = BAR_DEPTH) -> np.ndarray:
+    """Vertices of the strip `depth` deep along the edge uv[axis] = 0 (or = SIZE if far)."""
     s = SIZE - uv[:, axis] if far else uv[:, axis]
-    return np.flatnonzero(s <= BAR_DEPTH + 1e-12)
+    return np.flatnonzero(s <= depth + 1e-12)
 
 
 def round_vertices(uv: np.ndarray, corner) -> np.ndarray:
@@ -213,7 +213,7 @@ def clamped(mesh, material, direction):
     axis = 0 if direction == "warp" else 1
     X = flat(uv, direction)
     pivot = np.array([-SIZE + CLAMP_DEPTH, 0.0, 0.0])
-    clamp = ClipBody("clamp", np.flatnonzero(uv[:, axis] <= CLAMP_DEPTH + 1e-12), "bar", BAR_MASS, True, pivot)
+    clamp = ClipBody("clamp", bar_vertices(uv, axis, False, CLAMP_DEPTH), "bar", BAR_MASS, True, pivot)
     turns = np.radians(TILTS_DEG)
     loads = [Load(np.zeros(0), np.zeros((1, 3)), 1.0, turn=np.array([a])) for a in turns]
     return Scene(mesh, material, X, [clamp], []), loads, ["load"] * len(turns), []
