@@ -213,6 +213,35 @@ def test_clamped_bend_turns_its_clamp_and_keeps_its_edge_straight(tmp_path):
         Pr.build({"type": "bend", "support": "rail"}, {}, W.WorldMesh(uv0, _, 0.2), M.load_truth({"synthetic": "stvk_isotropic"}))
 
 
+def _clamped_tip(n):
+    """Tip height (m) of the clamped cantilever's last frame (clamp 30 deg up) on an n x n grid."""
+    from ddsim.cloth.mesh import grid_mesh
+    from rig.virtual import protocols as Pr
+    mat = M.load_truth({"synthetic": "stvk_isotropic", "bend_warp": 2e-4, "bend_weft": 2e-4})
+    g = grid_mesh(W.SIZE, W.SIZE, n, n)
+    mesh = W.WorldMesh(g.uv, g.triangles, mat.density)
+    proto = Pr.build({"name": "c", "type": "bend", "direction": "warp", "support": "clamp"},
+                     {"frames_per_ramp": 3}, mesh, mat)
+    states = W.simulate(proto.scene, proto.path if proto.path is not None else proto.loads)
+    return states[-1].x[np.isclose(mesh.uv[:, 0], W.SIZE), 2].mean()
+
+
+def test_a_clamped_edge_is_a_built_in_end_and_the_cantilever_converges(monkeypatch):
+    """The hinges on a clamp's edge bend on their free side only (hinge_dual_areas): with the
+    full A0 + A1 the root is twice as compliant and the droop converges O(h) (8% between 20 and
+    40 divisions); as a built-in end, under 1.5%."""
+    t20, t40 = _clamped_tip(20), _clamped_tip(40)
+    assert abs(t20 - t40) < 0.015 * abs(t40)
+    solver_init = W.Solver.__init__
+
+    def full_cells(self, scene, label=""):        # the clamp's edge hinges with A0 + A1, as before
+        solver_init(self, scene, label)
+        self.bend_area = None
+    monkeypatch.setattr(W.Solver, "__init__", full_cells)
+    o20 = _clamped_tip(20)
+    assert abs(o20 - t40) > 0.1 * abs(t40) and o20 < t20           # the old root: softer, far off
+
+
 def test_noise_levels(tmp_path):
     clean, _ = run(tmp_path, "clean", noise=QUIET, divisions=10, cycles=2, frames=3)
     noisy, _ = run(tmp_path, "noisy", noise=NOISE, divisions=10, cycles=2, frames=3)

@@ -192,7 +192,7 @@ def test_edge_lines_closer_than_a_quarter_cell_merge_into_one_grid_line():
     import ddsim.cloth.experiment as ex
     from ddsim.cloth.mesh import grid_mesh as gm
     m = gm(0.1, 0.1, 10, 10)
-    b = SimpleNamespace(rest_uv=m.uv, triangles=m.triangles, clips=[])
+    b = SimpleNamespace(rest_uv=m.uv, triangles=m.triangles, clips=[], experiment={"type": "bend"})
     orig = ex.edge_lines
     try:
         ex.edge_lines = lambda bundle: [(0, 0.0503), (0, 0.0501), (0, 0.0502), (0, 0.0801)]
@@ -201,3 +201,29 @@ def test_edge_lines_closer_than_a_quarter_cell_merge_into_one_grid_line():
         ex.edge_lines = orig
     assert np.any(np.isclose(us, 0.0502)) and np.any(np.isclose(us, 0.0801))
     assert np.min(np.diff(us)) > 0.004
+
+
+def _cantilever_tip(n, built_in=True, depth=0.02, B=1e-3):
+    """Tip droop (m) of a 0.1 m square held flat along its first `depth` of u, under gravity."""
+    from ddsim.cloth.mesh import rigid_triangles
+    mesh = grid_mesh(0.1, 0.1, n, n)
+    held = np.flatnonzero(mesh.uv[:, 0] <= depth + 1e-9)
+    if built_in:                 # as build_experiment marks a clip's triangles
+        mesh.rigid = rigid_triangles(mesh.triangles, [held])
+    vals = {"stretch_warp": [300.0], "stretch_weft": [300.0], "shear": [30.0], "bend_warp": [B], "bend_weft": [B]}
+    model = build_model("stvk", mesh, values=vals)
+    X = np.column_stack([mesh.uv, np.zeros(len(mesh.uv))])
+    scene = Scene(model, X, 0.2 * mesh.vertex_areas(), [ClipBC(held, False)])
+    x, info = scene.solve(FrameBC([np.eye(4)], [None], G), X.copy())
+    assert info.converged
+    return x[np.isclose(mesh.uv[:, 0], 0.1), 2].mean()
+
+
+def test_a_clip_edge_is_a_built_in_end_and_the_cantilever_converges():
+    """The fitter's hinges on a clip's edge bend on their free side only (mesh.rigid,
+    hinge_dual_areas), as the world's do: the droop then converges with the grid; with the full
+    A0 + A1 the root is too compliant by a cell's worth (O(h))."""
+    t = [_cantilever_tip(n) for n in (10, 20, 40)]
+    o = [_cantilever_tip(n, built_in=False) for n in (10, 20, 40)]
+    assert abs(t[1] - t[2]) < 0.25 * abs(o[1] - o[2])
+    assert abs(t[0] - t[2]) < 0.25 * abs(o[0] - o[2])

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ddsim.cloth.mesh import ClothMesh, conforming_lines, grid_mesh, interpolation_matrix, locate
+from ddsim.cloth.mesh import ClothMesh, conforming_lines, grid_mesh, interpolation_matrix, locate, rigid_triangles
 from ddsim.cloth.statics import ClipBC, FrameBC, PictureFrame, Scene, SupportPlane
 
 
@@ -96,7 +96,8 @@ def fitting_mesh(bundle, divisions: int, conform_round: bool = False) -> ClothMe
     for k in (0, 1):
         # a static clip's noisy poses put its edge line a little apart in every frame: one line
         req[k].extend(_merged([x for a, x in edges if a == k], 0.25 * size[k] / n[k]))
-    lines = [conforming_lines(lo[k], hi[k], int(n[k]), req[k]) for k in (0, 1)]
+    even = bundle.experiment.get("type") == "bend"       # hinges are what a bend test fits
+    lines = [conforming_lines(lo[k], hi[k], int(n[k]), req[k], even) for k in (0, 1)]
     return grid_mesh(0, 0, 0, 0, us=lines[0], vs=lines[1])
 
 
@@ -260,6 +261,8 @@ def build_experiment(bundle, model_factory, divisions: int, frame_step: int = 1,
                              None if s.edge_point is None else np.asarray(s.edge_point, float),
                              None if s.edge_normal is None else np.asarray(s.edge_normal, float))
                 for s in bundle.supports]
+    # a clip's held triangles are rigid: the hinges on its edge are built-in ends (hinge_dual_areas)
+    mesh.rigid = rigid_triangles(mesh.triangles, [c.vertices for c in clips])
     model = model_factory(mesh, float(bundle.specimen.get("warp_angle_rad", 0.0)))
     frame = None if fspec is None else PictureFrame(fspec[0], fspec[1], fspec[2])
     for k in (fspec[0] if fspec else []):

@@ -11,6 +11,7 @@ class ClothMesh:
     uv: np.ndarray          # (V, 2) material coordinates (m), u = warp
     triangles: np.ndarray   # (F, 3) counter-clockwise in uv
     shape: tuple | None = None   # (nu+1, nv+1) when built on a grid: vertex id = i * (nv+1) + j
+    rigid: np.ndarray | None = None   # (F,) bool: triangles a clip holds rigidly (hinge_dual_areas)
 
     @property
     def n_vertices(self) -> int:
@@ -53,6 +54,30 @@ class ClothMesh:
         return np.unique(u[cnt == 1])
 
 
+def rigid_triangles(triangles: np.ndarray, groups) -> np.ndarray:
+    """(F,) bool: triangles whose three vertices are all in one of `groups` (the vertex ids each
+    clip holds, which move with it as one rigid body)."""
+    owner = np.full(int(triangles.max()) + 1, -1)
+    for k, ids in enumerate(groups):
+        owner[np.asarray(ids, dtype=np.int64)] = k
+    o = owner[triangles]
+    return (o[:, 0] >= 0) & (o[:, 0] == o[:, 1]) & (o[:, 1] == o[:, 2])
+
+
+def hinge_dual_areas(areas: np.ndarray, pair: np.ndarray, rigid=None) -> np.ndarray:
+    """A0 + A1 per hinge (its two triangles `pair`), except at a clamped edge (one triangle rigid,
+    the other free): the bending lives on the free side only, so the free triangle's area. This is
+    the half dual cell of a built-in end of a discrete elastica; with the full A0 + A1 the root
+    hinge is twice as compliant and a cantilever's deflection converges only O(h) (36% too large
+    at 17 segments, 0.85 bending lengths long)."""
+    a = areas[pair]
+    out = a.sum(1)
+    if rigid is None:
+        return out
+    r = np.asarray(rigid, bool)[pair]
+    return np.where(r[:, 0] & ~r[:, 1], a[:, 1], np.where(r[:, 1] & ~r[:, 0], a[:, 0], out))
+
+
 def grid_mesh(width: float, height: float, nu: int, nv: int, pattern: str = "alternating",
               us=None, vs=None) -> ClothMesh:
     """Regular (nu+1) x (nv+1) grid over [0, width] x [0, height]; `pattern` picks the diagonals.
@@ -76,14 +101,27 @@ def grid_mesh(width: float, height: float, nu: int, nv: int, pattern: str = "alt
     return ClothMesh(uv, tris.astype(np.int64), (nu + 1, nv + 1))
 
 
-def conforming_lines(lo: float, hi: float, n: int, required) -> np.ndarray:
-    """n uniform grid lines over [lo, hi] with the `required` coordinates inserted (clip edges),
-    dropping uniform lines closer than 0.4 spacing to a required one."""
-    base = np.linspace(lo, hi, n + 1)
+def conforming_lines(lo: float, hi: float, n: int, required, even: bool = False) -> np.ndarray:
+    """Grid lines over [lo, hi] through the `required` coordinates (clip edges), h = (hi - lo) / n;
+    required lines within 0.2 h of an end are dropped. By default n uniform lines with the required
+    ones inserted, dropping uniform lines closer than 0.4 h to a required one. With `even`, each
+    stretch between consecutive lines of [lo, required..., hi] is divided evenly into
+    round(length / h) cells instead: the inserted lines leave thin columns (down to 0.4 h) beside a
+    clamp's edge, where hinges bend with another stiffness than in square cells, and on a clamped
+    cantilever fitted at 10 divisions an effect-free diagnosis named a heterogeneity (47% gain)
+    there. Membrane fits keep the default: even cells moved the Wang biaxial grids and their
+    grid-refinement check enough to leave C_vv at eps 0 undetermined (tests/test_wang_fit.py)."""
     h = (hi - lo) / n
-    req = np.array([r for r in required if lo + 0.2 * h < r < hi - 0.2 * h])
-    keep = [x for x in base if req.size == 0 or np.min(np.abs(req - x)) > 0.4 * h or x in (lo, hi)]
-    return np.unique(np.concatenate([keep, req]))
+    req = sorted(float(r) for r in required if lo + 0.2 * h < r < hi - 0.2 * h)
+    if not even:
+        base = np.linspace(lo, hi, n + 1)
+        keep = [x for x in base if not req or np.min(np.abs(np.array(req) - x)) > 0.4 * h or x in (lo, hi)]
+        return np.unique(np.concatenate([keep, req]))
+    stops = [lo] + [r for i, r in enumerate(req) if i == 0 or r > req[i - 1]] + [hi]
+    out = [np.array([lo])]
+    for a, b in zip(stops[:-1], stops[1:]):
+        out.append(np.linspace(a, b, max(1, int(np.floor((b - a) / h + 0.5))) + 1)[1:])
+    return np.concatenate(out)
 
 
 def locate(mesh: ClothMesh, points_uv: np.ndarray, chunk: int = 256):

@@ -16,7 +16,7 @@ import scipy.sparse as sp
 
 from ddsim import geometry as geo
 from ddsim.cloth.curves import StiffnessCurve
-from ddsim.cloth.mesh import ClothMesh
+from ddsim.cloth.mesh import ClothMesh, hinge_dual_areas
 
 CURVES = ("stretch_warp", "stretch_weft", "shear", "bend_warp", "bend_weft")
 MODELS = ("spring", "soft_constraints", "stvk")
@@ -246,7 +246,7 @@ def _hinge_terms(mesh, uvw, areas):
     hinges, pair = mesh.hinges(with_triangles=True)
     e = uvw[hinges[:, 1]] - uvw[hinges[:, 0]]
     le2 = np.einsum("ni,ni->n", e, e)
-    a01 = areas[pair].sum(1)
+    a01 = hinge_dual_areas(areas, pair, mesh.rigid)
     d = 2.0 * a01 / (3.0 * np.sqrt(le2))
     # constant k: k theta^2 |e|/h_e = 2 Psi(theta) * 3|e|^2/(A0+A1) = w Psi(kappa) with w below
     w = 2.0 * 3.0 * le2 / a01 * d ** 2

@@ -68,7 +68,7 @@ from scipy.interpolate import CubicSpline
 
 from ddsim import geometry as geo
 from ddsim.cloth.curves import StiffnessCurve
-from ddsim.cloth.mesh import ClothMesh
+from ddsim.cloth.mesh import ClothMesh, hinge_dual_areas
 
 STRAIN_SAT = ((7.0 / 6.0) ** 2 - 1.0) / 2.0      # ARCSim's w = 7/6 row as a Green strain
 DELTA_CONE = 2e-4
@@ -544,7 +544,7 @@ class HingeTable:
         hinges, pair = mesh.hinges(with_triangles=True)
         ed = uvw[hinges[:, 1]] - uvw[hinges[:, 0]]
         le2 = np.einsum("ni,ni->n", ed, ed)
-        a01 = areas[pair].sum(1)
+        a01 = hinge_dual_areas(areas, pair, mesh.rigid)
         self.d = 2.0 * a01 / (3.0 * np.sqrt(le2))
         self.w = 2.0 * 3.0 * le2 / a01 * self.d ** 2          # as models._hinge_terms
         alpha = np.arctan2(np.abs(ed[:, 1]), np.abs(ed[:, 0]))

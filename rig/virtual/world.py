@@ -15,6 +15,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.spatial import Delaunay
 
+from ddsim.cloth.mesh import hinge_dual_areas, rigid_triangles
 from ddsim.geometry import dihedral, dihedral_angle, green_diag, green_shear, shape_coefficients
 from ddsim.solve import SolveError, factorize, newton
 
@@ -92,6 +93,7 @@ class WorldMesh:
     hinges: np.ndarray = field(init=False)
     hinge_len: np.ndarray = field(init=False)
     hinge_area: np.ndarray = field(init=False)      # A0 + A1
+    hinge_tris: np.ndarray = field(init=False)      # (H, 2) the two triangles of each hinge
     hinge_alpha: np.ndarray = field(init=False)     # fold-line angle from u, in [0, pi/2]
 
     def __post_init__(self):
@@ -111,6 +113,7 @@ class WorldMesh:
         h = self.hinges
         f0 = np.array([tri_of[(i, j)] for i, j in h[:, :2]])
         f1 = np.array([tri_of[(j, i)] for i, j in h[:, :2]])
+        self.hinge_tris = np.column_stack([f0, f1])
         self.hinge_area = self.area[f0] + self.area[f1]
         self.hinge_alpha = np.arctan2(np.abs(d[:, 1]), np.abs(d[:, 0]))
 
@@ -147,27 +150,28 @@ def membrane_terms(mesh: WorldMesh, material, x: np.ndarray, frozen=None, histor
     return energy, grad, hess
 
 
-def hinge_terms(mesh: WorldMesh, material, theta: np.ndarray):
+def hinge_terms(mesh: WorldMesh, material, theta: np.ndarray, area=None):
     """Per-hinge energy f = (A0 + A1) / 4 Psi(kappa), kappa = theta l / (A0 + A1), and its first
     two derivatives in theta: ARCSim's ke l^2 / (2 (A0 + A1)) theta^2 / 4 for constant ke, and
-    its secant form (moment ke(kappa) theta) when ke depends on the curvature."""
-    l, A = mesh.hinge_len, mesh.hinge_area
+    its secant form (moment ke(kappa) theta) when ke depends on the curvature. `area`: the hinges'
+    dual areas where they are not A0 + A1 (a clamp's edge, Solver.bend_area)."""
+    l, A = mesh.hinge_len, mesh.hinge_area if area is None else area
     P, dP, d2P = material.hinge(mesh.hinge_alpha, theta * l / A)
     return A / 4 * P, l / 4 * dP, l * l / (4 * A) * d2P
 
 
-def bending_terms(mesh: WorldMesh, material, x: np.ndarray):
+def bending_terms(mesh: WorldMesh, material, x: np.ndarray, area=None):
     """Bending energy, gradient f' dtheta and Hessian f'' dtheta dtheta^T + f' d2theta."""
     theta, g, H = dihedral(x, mesh.hinges)
-    f, d1, d2 = hinge_terms(mesh, material, theta)
+    f, d1, d2 = hinge_terms(mesh, material, theta, area)
     grad = d1[:, None] * g
     hess = d2[:, None, None] * np.einsum("hi,hj->hij", g, g) + d1[:, None, None] * H
     return float(f.sum()), grad, hess
 
 
-def bending_energy(mesh: WorldMesh, material, x: np.ndarray) -> float:
+def bending_energy(mesh: WorldMesh, material, x: np.ndarray, area=None) -> float:
     theta, _ = dihedral_angle(x, mesh.hinges)
-    return float(hinge_terms(mesh, material, theta)[0].sum())
+    return float(hinge_terms(mesh, material, theta, area)[0].sum())
 
 
 def table_terms(x: np.ndarray, k: np.ndarray):
@@ -314,6 +318,9 @@ class Solver:
         clamped = owner >= 0
         base[clamped] = self.clip_base[owner[clamped]]
         self.vertex_base = base                              # -1: moved by a fixed clip
+        # a clip moves its vertices as one rigid body: hinges on its edge are built-in ends
+        self.bend_area = hinge_dual_areas(mesh.area, mesh.hinge_tris,
+                                          rigid_triangles(mesh.tris, [c.vertices for c in scene.clips]))
         self.n = 3 * (len(free_v) + len(free_c))
         self.free_c = free_c
         self.mass_clip = np.array([clip.mass for clip in scene.clips])
@@ -415,7 +422,7 @@ class Solver:
         n = self.n
         history = None if ref.z is None else (ref.z, load.time - ref.time)
         Em, gm, Hm = membrane_terms(mesh, scene.material, x, frozen, history)
-        Eb, gb, Hb = bending_terms(mesh, scene.material, x)
+        Eb, gb, Hb = bending_terms(mesh, scene.material, x, self.bend_area)
         g = np.zeros(n)
         data = []
         for k, ge in enumerate((gm, gb)):
@@ -653,6 +660,8 @@ class FrameSolver(Solver):
         if sorted(self.frame.bars) != list(range(len(scene.clips))):
             raise WorldError(f"{label}: every clip of a picture frame must be one of its bars")
         self.full = Solver(Scene(mesh, scene.material, scene.X, [], [], scene.table), label)
+        self.full.bend_area = hinge_dual_areas(mesh.area, mesh.hinge_tris,
+                                               rigid_triangles(mesh.tris, [c.vertices for c in scene.clips]))
         self.free_v = np.flatnonzero(owner < 0)
         self.free_dofs = (3 * self.free_v[:, None] + np.arange(3)).ravel()
         self.bar_v = [scene.clips[c].vertices for c in self.frame.bars]
