@@ -6,10 +6,11 @@ material (a shipped table such as 11oz-black-denim, or stvk_isotropic).
 
     .venv/bin/python bench/bench_diagnose.py [--causes all|hysteresis,...] [--seeds 3] [--null 10] [--two 3]
         [--baselines stvk,wang] [--truth 11oz-black-denim] [--no-full]
-        [--bend clamp|table_edge] [--bend-world 20] [--bend-divisions 10] [--bend-B 2e-4]
+        [--bend clamp|table_edge] [--bend-world 40] [--bend-divisions 10] [--bend-B 2e-4]
 
 The bending causes and every other null are bend datasets: by default the tests' cantilevers from a
-tilting clamp of a stiff fabric (B 2e-4 N m) on a 20-division world fitted at 10 divisions.
+tilting clamp of a stiff fabric (B 2e-4 N m) on a 40-division world fitted at 10 divisions (on a
+20-division world 2 of 14 bend-only nulls named a heterogeneity; docs/diagnose.md).
 """
 from __future__ import annotations
 
@@ -71,7 +72,7 @@ def main():
     ap.add_argument("--no-full", action="store_true", help="skip the timed full diagnosis")
     ap.add_argument("--bend", default="clamp", choices=["clamp", "table_edge"],
                     help="the bend tests of the bending causes and bend nulls (clamp: the tests' tilting clamp)")
-    ap.add_argument("--bend-world", type=int, default=20, help="world divisions of the bend datasets")
+    ap.add_argument("--bend-world", type=int, default=40, help="world divisions of the bend datasets")
     ap.add_argument("--bend-divisions", type=int, default=10, help="fitting grid of the bend datasets")
     ap.add_argument("--bend-B", type=float, default=2e-4,
                     help="the stvk_isotropic truth's bending stiffness B (N m) on bend datasets (the tests': 2e-4)")

@@ -28,9 +28,11 @@ SEED = int(os.environ.get("DDSIM_TEST_SEED", "2012"))
 MEMBRANE = ["stretch_warp", "stretch_weft"]
 BENDING = ["bend_warp", "bend_weft"]
 # the bending causes are hidden in cantilevers from a tilting clamp (support: clamp) of a stiff
-# fabric, whose bending length (B / w)^(1/3) = 4.7 cm spans several cells, on a 20-division world
+# fabric, whose bending length (B / w)^(1/3) = 4.7 cm spans several cells, on a 40-division world
 # fitted at 10 divisions: over a table edge, or on the 6-division grid, the in-family bending misfit
-# hides them (docs/diagnose.md, Known limits). Their magnitudes come from their own stream.
+# hides them (docs/diagnose.md, Known limits). On a 20-division world the Delaunay triangles bend
+# unlike the fitter's squares by enough that a disc or an anisotropy fits some of it (z 2.4 for the
+# hidden nonlinearity here). Their magnitudes come from their own stream.
 CLAMPED = ["bend_clamp_warp", "bend_clamp_weft"]
 CLAMP_CATALOG = {f"bend_clamp_{d}": {"type": "bend", "direction": d, "support": "clamp", "role": "fit"}
                  for d in ("warp", "weft")}
@@ -87,7 +89,7 @@ def specimens():
     for i, cause in enumerate(BEND_CAUSES):
         eff = draw_effect(cause, int(bend_rng.integers(1 << 30)))
         if cause in RUN:
-            out[f"hide-{cause}"] = ({"kind": "cloth", "world": {**world(600 + i, [eff], truth=STIFF), "divisions": 20},
+            out[f"hide-{cause}"] = ({"kind": "cloth", "world": {**world(600 + i, [eff], truth=STIFF), "divisions": 40},
                                      "experiments": CLAMPED, "diagnose": {"divisions": 10}}, [eff])
     return out, {**base, **CLAMP_CATALOG}
 
