@@ -160,6 +160,11 @@ def hinge_terms(mesh: WorldMesh, material, theta: np.ndarray, area=None):
     return A / 4 * P, l / 4 * dP, l * l / (4 * A) * d2P
 
 
+def clip_bend_area(mesh: WorldMesh, clips) -> np.ndarray:
+    """Hinge dual areas with each clip's edge a built-in end (a clip moves its vertices rigidly)."""
+    return hinge_dual_areas(mesh.area, mesh.hinge_tris, rigid_triangles(mesh.tris, [c.vertices for c in clips]))
+
+
 def bending_terms(mesh: WorldMesh, material, x: np.ndarray, area=None):
     """Bending energy, gradient f' dtheta and Hessian f'' dtheta dtheta^T + f' d2theta."""
     theta, g, H = dihedral(x, mesh.hinges)
@@ -319,8 +324,7 @@ class Solver:
         base[clamped] = self.clip_base[owner[clamped]]
         self.vertex_base = base                              # -1: moved by a fixed clip
         # a clip moves its vertices as one rigid body: hinges on its edge are built-in ends
-        self.bend_area = hinge_dual_areas(mesh.area, mesh.hinge_tris,
-                                          rigid_triangles(mesh.tris, [c.vertices for c in scene.clips]))
+        self.bend_area = clip_bend_area(mesh, scene.clips)
         self.n = 3 * (len(free_v) + len(free_c))
         self.free_c = free_c
         self.mass_clip = np.array([clip.mass for clip in scene.clips])
@@ -660,8 +664,7 @@ class FrameSolver(Solver):
         if sorted(self.frame.bars) != list(range(len(scene.clips))):
             raise WorldError(f"{label}: every clip of a picture frame must be one of its bars")
         self.full = Solver(Scene(mesh, scene.material, scene.X, [], [], scene.table), label)
-        self.full.bend_area = hinge_dual_areas(mesh.area, mesh.hinge_tris,
-                                               rigid_triangles(mesh.tris, [c.vertices for c in scene.clips]))
+        self.full.bend_area = clip_bend_area(mesh, scene.clips)
         self.free_v = np.flatnonzero(owner < 0)
         self.free_dofs = (3 * self.free_v[:, None] + np.arange(3)).ravel()
         self.bar_v = [scene.clips[c].vertices for c in self.frame.bars]
