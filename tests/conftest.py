@@ -13,11 +13,12 @@ import pytest  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 
 
-def run_snakemake(workdir, *targets, timeout=1800):
-    """The pipeline on `workdir`/config.yaml (replacing the embedded config), two cores, as a user runs it."""
+def run_snakemake(workdir, *targets, timeout=1800, first=()):
+    """The pipeline on `workdir`/config.yaml (replacing the embedded config), two cores, as a user runs it;
+    the targets `first` (the longest jobs) are scheduled first, so the short ones fill the other core."""
     exe = Path(sys.executable).with_name("snakemake")
     cmd = [str(exe), "-s", str(REPO / "Snakefile"), "-d", str(workdir), "--configfile", str(workdir / "config.yaml"),
-           "--replace-workflow-config", "-c2", *targets]
+           "--replace-workflow-config", *(["--prioritize", *first] if first else []), "-c2", *targets]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
 
 

@@ -4,9 +4,10 @@ it into the specimen's world: block, which only rig/virtual reads, and runs the 
 Snakemake (one DAG, all specimens, two cores). Each specimen measures the same experiments
 whatever is hidden in it; the diagnosis sees only the bundles.
 
-Small specimens (a 10-division world, a 6-division fit, two load cycles, 10 frames per test; the
-bending causes on clamped cantilevers, a 20-division world and a 10-division fit); bench/bench_diagnose.py
-runs more seeds and prints the rates."""
+Small specimens (a 10-division world, a 6-division fit, two load cycles, 10 of the 15 frames per
+test, all 15 for two effects at once; the bending causes on clamped cantilevers, a 40-division world
+and a 10-division fit; one hidden cause: the diagnosis stops at its first finding);
+bench/bench_diagnose.py runs more seeds, every round, and prints the rates."""
 import json
 import os
 import shutil
@@ -50,6 +51,9 @@ N_NULL = int(os.environ.get("DDSIM_TEST_NULL", "10"))
 # (the seeds and magnitudes stay those of the whole run)
 ONLY = [c for c in os.environ.get("DDSIM_TEST_ONLY", "").split(",") if c]
 RUN = [c for c in (*CAUSES, *BEND_CAUSES) if not ONLY or c in ONLY]
+# one hidden cause: the test checks the first finding, so the diagnosis stops there (a further round
+# costs 1-3 minutes a specimen); bench/bench_diagnose.py runs every round and counts second findings
+ONE = {"max_findings": 1}
 
 
 def world(seed, effects, glitches=(), truth=None):
@@ -69,33 +73,39 @@ def specimens():
         if cause not in RUN:
             continue
         out[f"hide-{cause}"] = ({"kind": "cloth", "world": world(100 + i, [eff]), "experiments": exps,
-                                 "diagnose": {}}, [eff])
+                                 "diagnose": ONE}, [eff])
     for k in range(N_NULL):
         exps = MEMBRANE if (k % 2 == 0 or not ALL) else BENDING
         out[f"null-{k}"] = ({"kind": "cloth", "world": world(200 + k, []), "experiments": exps, "diagnose": {}}, [])
     two = [draw_effect("anisotropy", int(rng.integers(1 << 30))), draw_effect("hysteresis", int(rng.integers(1 << 30)))]
     glitchy = [{"type": "force_dropout"}, {"type": "marker_loss"}]
     if not ONLY:
-        out["two-effects"] = ({"kind": "cloth", "world": world(300, two), "experiments": MEMBRANE, "diagnose": {}}, two)
+        # every frame (15 per test): on 10 of them, the anisotropy given the fitted friction gained
+        # 23% at z 1.9 (z 2.1 refitted), below the 2.5 bar; on all 15, 36% at z 3.9 (docs/diagnose.md)
+        out["two-effects"] = ({"kind": "cloth", "world": world(300, two), "experiments": MEMBRANE,
+                               "diagnose": {"frames_per_experiment": 0, "max_findings": 2}}, two)
         out["null-glitches"] = ({"kind": "cloth", "world": world(400, [], glitchy), "experiments": MEMBRANE,
                                  "diagnose": {}}, [])
         # the Wang tables as the baseline, on a measured anisotropic table (warp and weft differ)
-        # with hidden hysteresis: the tables cover the anisotropy, the friction is named
+        # with hidden hysteresis: the tables cover the anisotropy, the friction is named. Only the
+        # best-screened candidate is fitted (each table fit with its cross-validation takes 1-3
+        # minutes); the friction against its rivals (viscosity, time offset) is hide-hysteresis's test
         hyst = [draw_effect("hysteresis", int(rng.integers(1 << 30)))]
         out["wang-hysteresis"] = ({"kind": "cloth", "world": world(500, hyst, truth={"table": "11oz-black-denim"}),
                                    "experiments": MEMBRANE,
-                                   "diagnose": {"baseline": {"model": "wang"}, "max_findings": 1}}, hyst)
+                                   "diagnose": {"baseline": {"model": "wang"}, "max_findings": 1,
+                                                "max_candidates": 1}}, hyst)
     bend_rng = np.random.default_rng([SEED, 1])
     for i, cause in enumerate(BEND_CAUSES):
         eff = draw_effect(cause, int(bend_rng.integers(1 << 30)))
         if cause in RUN:
             out[f"hide-{cause}"] = ({"kind": "cloth", "world": {**world(600 + i, [eff], truth=STIFF), "divisions": 40},
-                                     "experiments": CLAMPED, "diagnose": {"divisions": 10}}, [eff])
+                                     "experiments": CLAMPED, "diagnose": {**ONE, "divisions": 10}}, [eff])
     return out, {**base, **CLAMP_CATALOG}
 
 
-def snakemake(workdir, *targets):
-    return run_snakemake(workdir, *targets, timeout=3000)
+def snakemake(workdir, *targets, first=()):
+    return run_snakemake(workdir, *targets, timeout=3000, first=first)
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +117,8 @@ def run(tmp_path_factory):
            "specimens": {k: v[0] for k, v in specs.items()}}
     (tmp / "config.yaml").write_text(yaml.safe_dump(cfg))
     targets = [f"results/{s}/diagnosis.json" for s in specs]
-    r = snakemake(tmp, *targets)
+    # the two longest diagnoses (~4 and ~7 min) start first
+    r = snakemake(tmp, *targets, first=[t for t in targets if "/two-effects/" in t or "/wang-hysteresis/" in t])
     assert r.returncode == 0, r.stderr[-5000:]
     docs = {s: json.loads((tmp / "results" / s / "diagnosis.json").read_text()) for s in specs}
     for s, d in docs.items():
@@ -197,7 +208,7 @@ def test_diagnose_on_the_bundles_alone_gives_the_same_answer(run, tmp_path):
     alone = tmp_path / "alone"
     for e in specs[s][0]["experiments"]:
         shutil.copytree(tmp / "results" / s / "measured" / e, alone / e)
-    cfg = json.dumps({"divisions": 6, "frames_per_experiment": 10, "seed": 1})
+    cfg = json.dumps({"divisions": 6, "frames_per_experiment": 10, "seed": 1, **specs[s][0]["diagnose"]})
     exe = Path(sys.executable).with_name("ddsim")
     r = subprocess.run([str(exe), "diagnose", "--config", cfg, "--out", str(tmp_path / "d.json"), "--md",
                         str(tmp_path / "d.md"), "--plots", str(tmp_path / "plots"),
