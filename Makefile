@@ -15,8 +15,10 @@ CONFIG_ARGS := --configfile $(CONFIG) $(if $(filter-out $(DEFAULT_CONFIG),$(CONF
 run: sysdeps $(STAMP)
 	$(BIN)/snakemake --cores 2 $(CONFIG_ARGS)
 
+# two workers, a file each (its module fixtures, e.g. one Snakemake run, stay on one worker):
+# alone the suite kept 1.2 of the 2 cores busy
 test: sysdeps $(STAMP)
-	$(BIN)/python -m pytest -q tests
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile tests
 
 bench: sysdeps $(STAMP)
 	@set -e; for f in bench/*.py; do \
