@@ -6,7 +6,7 @@ Snakemake (rig -> tetrahedralize -> diagnose, two cores). The diagnosis sees the
 tet mesh only; the truth is read here, for the location check.
 
 Small: a 3,000-element world, a ~1,500-element fit mesh, nine pokes (a 3 x 3 grid, 20 mm disc) of three depths.
-bench/bench_diagnose_solid.py runs more seeds."""
+bench/bench_diagnose_solid.py runs more seeds, and the heterogeneity this suite leaves out (WEAK)."""
 import json
 import os
 
@@ -32,6 +32,9 @@ WEAK = {
                      "with the ball 5-19 mm from the centre, but the paired z over frames is 2.0-2.55 (named on 2 of "
                      "6 datasets)",
 }
+# a weak cause's specimen (an xfail that cannot fail the suite, ~4 CPU-minutes) runs with
+# DDSIM_TEST_ALL=1 only; bench/bench_diagnose_solid.py measures its rate (docs/diagnose.md)
+CAUSES = [c for c in ("heterogeneity", "strain_stiffening") if c not in WEAK or os.environ.get("DDSIM_TEST_ALL") == "1"]
 
 
 def world(seed, effects):
@@ -45,6 +48,8 @@ def specimens():
     out = {}
     for i, cause in enumerate(("heterogeneity", "strain_stiffening")):
         eff = draw_effect(cause, int(rng.integers(1 << 30)), kind="solid")
+        if cause not in CAUSES:
+            continue
         out[f"hide-{cause}"] = ({"kind": "solid", "world": world(600 + i, [eff]), "tetrahedralize": TET,
                                  "diagnose": {}}, [eff])
     out["null-0"] = ({"kind": "solid", "world": world(700, []), "tetrahedralize": TET, "diagnose": {}}, [])
@@ -82,7 +87,7 @@ def test_null_specimen_reports_nothing(run):
 
 
 @pytest.mark.parametrize("cause", [pytest.param(c, marks=pytest.mark.xfail(reason=WEAK[c], strict=False))
-                                   if c in WEAK else c for c in ("heterogeneity", "strain_stiffening")])
+                                   if c in WEAK else c for c in CAUSES])
 def test_hidden_cause_is_named_first(run, cause):
     from rig.virtual.tissue import true_truth      # the truth, for the check only
     _, specs, docs = run
