@@ -102,6 +102,7 @@ def main():
                 print(f"  result: {doc['result']}")
         causes = list(CAUSES) if a.causes == "all" else [c for c in a.causes.split(",") if c]
         hits = {(c, b): 0 for c in causes + ["null", "two"] for b in bases}
+        extra = {(c, b): 0 for c in causes for b in bases}     # a further finding beside the one hidden
         secs = {b: [] for b in bases}
 
         def run(label, bundles, bend=False):
@@ -127,6 +128,7 @@ def main():
                 for b, d in docs.items():
                     first = d["findings"][0] if d["findings"] else None
                     hits[(cause, b)] += bool(first and first["cause"] == cause and first["gain"] >= 0.3)
+                    extra[(cause, b)] += any(f["cause"] != cause for f in d["findings"])
         for s in range(a.null):
             bend = s % 2 == 1
             names = bend_names if bend else ["stretch_warp", "stretch_weft"]
@@ -144,7 +146,8 @@ def main():
         print(f"\ntruth {a.truth}")
         print(f"{'cause':22s} " + " ".join(f"{b:>10s}" for b in bases) + "   (named first with gain >= 30%)")
         for cause in causes:
-            print(f"{cause:22s} " + " ".join(f"{hits[(cause, b)]:>8d}/{a.seeds}" for b in bases))
+            print(f"{cause:22s} " + " ".join(f"{hits[(cause, b)]:>8d}/{a.seeds}" for b in bases)
+                  + "   (another cause found too: " + ", ".join(f"{extra[(cause, b)]}/{a.seeds}" for b in bases) + ")")
         if a.two:
             print(f"{'aniso + hysteresis':22s} " + " ".join(f"{hits[('two', b)]:>8d}/{a.two}" for b in bases)
                   + "   (both found)")
