@@ -202,7 +202,7 @@ def test_diagnose_on_the_bundles_alone_gives_the_same_answer(run, tmp_path):
     """The stage reads nothing but the bundles: copied into an empty folder, `ddsim diagnose` gives
     the same findings as the Snakemake run."""
     tmp, specs, docs = run
-    s = "hide-time_offset"
+    s = "hide-force_sensor_offset"      # a finding with an offset, and the quickest (~40 s): it runs last
     if s not in specs:
         pytest.skip("DDSIM_TEST_ONLY names other causes: this specimen is not in the run (a developer option; CI runs all)")
     alone = tmp_path / "alone"
@@ -218,5 +218,7 @@ def test_diagnose_on_the_bundles_alone_gives_the_same_answer(run, tmp_path):
     got = json.loads((tmp_path / "d.json").read_text())
     assert [f["cause"] for f in got["findings"]] == [f["cause"] for f in docs[s]["findings"]]
     assert [round(f["gain"], 6) for f in got["findings"]] == [round(f["gain"], 6) for f in docs[s]["findings"]]
+    offsets = lambda d: [v for f in d["findings"] for v in f.get("offset", {}).get("newton", {}).values()]  # noqa: E731
+    assert offsets(docs[s]) and offsets(got) == pytest.approx(offsets(docs[s]), rel=1e-6)
     assert (tmp_path / "d.md").read_text().startswith("# Diagnosis")
     assert any(p.name == "diagnose_residuals.png" for p in (tmp_path / "plots").iterdir())
