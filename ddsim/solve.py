@@ -13,6 +13,7 @@ class SolveError(RuntimeError):
 
 
 CHORD_TOL_FACTOR = 1e-3    # chord steps continue to this fraction of the tolerance (see _newton_chord)
+CHORD_SLOW = 0.1           # a chord step that cuts the gradient by less than this factor is the last one
 
 
 @dataclass
@@ -120,22 +121,27 @@ def _newton_chord(fun, grad, y0, tol, max_iter, max_step, label):
     y = np.array(y0, dtype=float)
     E, g, H = fun(y)
     reg_count, mu, lu = 0, 0.0, None
+    chordal = False                         # y came from a chord step
 
     for it in range(max_iter):
         gn = float(np.abs(g).max()) if g.size else 0.0
         # a Newton step lands far below tol (quadratic convergence); chord steps converge linearly
         # and would stop just below it, so they go on to CHORD_TOL_FACTOR tol while they contract:
         # the solution (and a fit's objective through it) is as accurate as Newton's
-        if gn < tol and (lu is None or gn < CHORD_TOL_FACTOR * tol):
+        if gn < tol and (not chordal or gn < CHORD_TOL_FACTOR * tol):
             return y, NewtonInfo(it, E, gn, True, reg_count)
         if lu is not None:                  # chord step: the last factorization, if it still contracts
             d = _cap(-lu.solve(g), max_step)
             slope = float(d @ g)
             if np.all(np.isfinite(d)) and slope < 0:
                 Ec, gc = grad(y + d)
-                if (Ec <= E + 1e-4 * slope or abs(Ec - E) <= 1e-13 * max(1.0, abs(E))) \
-                        and np.abs(gc).max() <= 0.5 * gn:
-                    y, E, g, H = y + d, Ec, gc, None
+                gcn = float(np.abs(gc).max())
+                if (Ec <= E + 1e-4 * slope or abs(Ec - E) <= 1e-13 * max(1.0, abs(E))) and gcn <= 0.5 * gn:
+                    y, E, g, H, chordal = y + d, Ec, gc, None, True
+                    if gcn > CHORD_SLOW * gn:
+                        # linear convergence at this rate takes many gradients where a fresh
+                        # Newton step (quadratic) takes one Hessian: refresh it next
+                        lu = None
                     continue
             lu = None
             if gn < tol:
@@ -143,7 +149,7 @@ def _newton_chord(fun, grad, y0, tol, max_iter, max_step, label):
         if H is None:
             E, g, H = fun(y)
             gn = float(np.abs(g).max())
-            if gn < tol:
+            if gn < tol and not chordal:
                 return y, NewtonInfo(it, E, gn, True, reg_count)
         step, fac, mu, regs = _descent_step(H, g, mu, gn, label)
         reg_count += regs
@@ -157,7 +163,7 @@ def _newton_chord(fun, grad, y0, tol, max_iter, max_step, label):
                 mu = 1e-6
                 continue
             raise SolveError(f"{label}: line search failed (|g| = {gn:.3e})")
-        y, E, g, H = y + t * step, En, gn_, None
+        y, E, g, H, chordal = y + t * step, En, gn_, None, False
         lu = fac if (unregularized and t == 1.0) else None
         mu = mu * 0.1 if mu > 1e-8 else 0.0
     gn = float(np.abs(g).max())
