@@ -57,6 +57,29 @@ def test_extended_energy_gradient_and_hessian_match_finite_differences(base, ter
     assert np.linalg.norm(fd - H @ d.ravel()) <= 1e-5 * max(1.0, np.linalg.norm(fd))
 
 
+def test_friction_and_viscosity_assembled_with_the_model_equal_the_separate_sum():
+    """The fused path (the densities added to the St.VK terms' stresses) gives the separately
+    assembled energy, gradient and Hessian of the same terms."""
+    class Opaque:                   # not a ClothModel: Extended assembles the terms on their own
+        def __init__(self, m):
+            self._m = m
+
+        def __getattr__(self, k):
+            return getattr(self._m, k)
+
+    rng = np.random.default_rng(3)
+    m = _model("stvk")
+    spec = baseline_spec("stvk").copy(friction=3.0, viscosity=50.0)
+    x = _x(m, rng)
+    sm = scaled_model(m, spec)
+    prev = _prev(Extended(sm, spec), x + 1e-3 * rng.standard_normal(x.shape))
+    fused = Extended(sm, spec, h=0.7, dt=0.5, prev=prev).energy(x)
+    apart = Extended(Opaque(sm), spec, h=0.7, dt=0.5, prev=prev).energy(x)
+    assert fused[0] == pytest.approx(apart[0], rel=1e-12)
+    assert np.allclose(fused[1], apart[1], rtol=1e-10, atol=1e-12 * np.abs(apart[1]).max())
+    assert abs(fused[2] - apart[2]).max() <= 1e-10 * abs(apart[2]).max()
+
+
 @pytest.mark.parametrize("base,term", TERMS)
 def test_effect_columns_are_the_parameter_derivative_of_the_gradient(base, term):
     rng = np.random.default_rng(2)

@@ -124,8 +124,10 @@ class ClothModel:
             self._pattern[key] = (indptr.astype(itype), cols.astype(itype), slot.astype(itype), nnz)
         return self._pattern[key]
 
-    def energy(self, x, values=None, hessian=True):
-        """Internal energy, gradient (3V,) and sparse Hessian (3V, 3V) at positions x (V, 3)."""
+    def energy(self, x, values=None, hessian=True, extra=None):
+        """Internal energy, gradient (3V,) and sparse Hessian (3V, 3V) at positions x (V, 3).
+        extra: optional (term, eps) -> None or (energy, dE/deps (n,), d2E/deps2 (n,)) of a further
+        density of the term's strain (the diagnosis' friction and viscosity), assembled with it."""
         values = self.values if values is None else values
         E = 0.0
         # sum the stresses of terms sharing a measure first: one outer product per measure
@@ -135,12 +137,19 @@ class ClothModel:
             c = np.asarray(values[t.curve])
             w = t.weight
             E += float(w @ (psi @ c))
+            s1, s2 = w * (d1 @ c), (w * (d2 @ c) if hessian else 0.0)
+            more = extra(t, eps) if extra is not None else None
+            if more is not None:
+                E += more[0]
+                s1 = s1 + more[1]
+                if hessian:
+                    s2 = s2 + more[2]
             key = (id(t.elems), id(g))
             if key not in per:
                 per[key] = [t.elems, g, h, 0.0, 0.0]
-            per[key][3] = per[key][3] + w * (d1 @ c)
+            per[key][3] = per[key][3] + s1
             if hessian:
-                per[key][4] = per[key][4] + w * (d2 @ c)
+                per[key][4] = per[key][4] + s2
         acc = {}
         for elems, g, h, s1, s2 in per.values():
             a = acc.setdefault(id(elems), [elems, 0.0, [], [], []])

@@ -47,9 +47,11 @@ POISSON_RATIO_MAX = 0.9
 COUPLED = ("stretch_warp", "stretch_weft")   # the curves of G_uu and G_vv that the coupling joins
 # Hessian assemblies a Levenberg-Marquardt trial's frame solve may take (fitting.levenberg_marquardt):
 # the trial solves of the CI poisson specimen took at most 124 (43 once no trial sits on the bound),
-# one that fails ~1050 (Scene.solve's 200 chord iterations, then 200 plain ones; ddsim.solve.newton),
-# so a trial that cannot simulate is given up at under a third of that
-TRIAL_NEWTON_BUDGET = 300
+# one that fails ~1050 (Scene.solve's 200 chord iterations, then 200 plain ones; ddsim.solve.newton).
+# Friction trials whose stress makes the flat sheet a saddle (gradient 1e-6, then it buckles) took
+# 27-143 when they converged; at 300 the ones that never did cost a third of a friction fit (4-5 s
+# each); at 150 the CI diagnoses name the same causes with the same gains (+-1%)
+TRIAL_NEWTON_BUDGET = 150
 
 
 class NewtonBudget(SolveError):
@@ -414,14 +416,40 @@ class Extended:
                 cache[k] = t.measure(x)
         return cache
 
+    def _history_density(self, fr, vi):
+        """(term, eps) -> the friction s h tanh(eps_prev/e0) eps and viscous eta/(2 dt) (eps - eps_prev)^2
+        densities (weighted: energy, first and second derivative in eps) of a membrane term."""
+        ids = {id(t) for t in self.membrane}
+        fh = fr * self.h if self.prev is not None else 0.0
+
+        def density(t, eps):
+            if id(t) not in ids:
+                return None
+            w, e_add, d1, d2 = t.weight, 0.0, 0.0, 0.0
+            if fh != 0.0:
+                c = np.tanh(self.prev[id(t)] / ABS_EPS)
+                e_add += fh * float(w @ (c * eps))
+                d1 = d1 + fh * w * c
+            if vi != 0.0:
+                de = eps - self.prev[id(t)]
+                e_add += 0.5 * vi / self.dt * float(w @ de ** 2)
+                d1 = d1 + vi / self.dt * w * de
+                d2 = d2 + vi / self.dt * w
+            return e_add, d1, d2
+        return density
+
     def energy(self, x, values=None, hessian=True):
         if hessian:
             self._charge()
-        E, g, H = self.m.energy(x, hessian=hessian)
         s = self.spec
         fr = s.friction if s.friction is not None else 0.0
         vi = s.viscosity if (s.viscosity is not None and self.dt and self.prev is not None) else 0.0
         po = s.poisson if s.poisson is not None else 0.0
+        if (fr * self.h != 0.0 or vi != 0.0) and po == 0.0 and isinstance(self.m, ClothModel):
+            # friction and viscosity are densities of the membrane strains: assembled with the
+            # model's own (one Hessian; a separate sparse sum cost as much again)
+            return self.m.energy(x, hessian=hessian, extra=self._history_density(fr, vi))
+        E, g, H = self.m.energy(x, hessian=hessian)
         if fr * self.h == 0.0 and vi == 0.0 and po == 0.0:
             return E, g, H
         M = self._strains(x)
