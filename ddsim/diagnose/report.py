@@ -85,7 +85,9 @@ def residual_plots(plots_dir, specimen, ctx):
             for e in data.exps:
                 if e.type in kinds:
                     pts.append(e.S @ e.scene.model.mesh.uv)
-                    vals.append(np.nanmean(np.linalg.norm(ev.per_exp[e.name], axis=-1), axis=0) * 1e3)
+                    d = np.linalg.norm(ev.per_exp[e.name], axis=-1)
+                    seen = np.isfinite(d).sum(0)        # a point never observed (clipped) stays blank
+                    vals.append(np.where(seen > 0, np.nansum(d, axis=0) / np.maximum(seen, 1), np.nan) * 1e3)
             maps.append((np.concatenate(pts), np.concatenate(vals)) if pts else None)
         top = max((np.nanmax(m[1]) for m in maps if m is not None), default=1.0)
         for ax, m, title in zip(row, maps, ("baseline", "final model")):
