@@ -1,4 +1,4 @@
-"""Hidden effects, found blind. The virtual rig injects one effect (or two, or none) at a magnitude
+"""Hidden effects, found blind. The virtual rig injects one effect (or two) at a magnitude
 drawn from the seed inside the effect's stated range (rig.virtual.effects.RANGES); the test writes
 it into the specimen's world: block, which only rig/virtual reads, and runs the pipeline through
 Snakemake (one DAG, all specimens, two cores). Each specimen measures the same experiments
@@ -7,7 +7,9 @@ whatever is hidden in it; the diagnosis sees only the bundles.
 Small specimens (a 10-division world, a 6-division fit, two load cycles, 10 of the 15 frames per
 test, all 15 for two effects at once; the bending causes on clamped cantilevers, a 40-division world
 and a 10-division fit; one hidden cause: the diagnosis stops at its first finding);
-bench/bench_diagnose.py runs more seeds, every round, and prints the rates."""
+bench/bench_diagnose.py runs more seeds, every round, and prints the rates. The effect-free datasets
+are tests/test_diagnose_null.py's (a Snakemake run of their own, so that the suite's two workers
+share the diagnoses)."""
 import json
 import os
 import shutil
@@ -27,7 +29,6 @@ REPO = Path(__file__).resolve().parents[1]
 SEED = int(os.environ.get("DDSIM_TEST_SEED", "2012"))
 
 MEMBRANE = ["stretch_warp", "stretch_weft"]
-BENDING = ["bend_warp", "bend_weft"]
 # the bending causes are hidden in cantilevers from a tilting clamp (support: clamp) of a stiff
 # fabric, whose bending length (B / w)^(1/3) = 4.7 cm spans several cells, on a 40-division world
 # fitted at 10 divisions: over a table edge, or on the 6-division grid, the in-family bending misfit
@@ -39,14 +40,9 @@ CLAMP_CATALOG = {f"bend_clamp_{d}": {"type": "bend", "direction": d, "support": 
                  for d in ("warp", "weft")}
 STIFF = {"synthetic": "stvk_isotropic", "bend_warp": 2e-4, "bend_weft": 2e-4}
 BEND_CAUSES = ("bending_nonlinearity", "bending_anisotropy")
-# DDSIM_TEST_ALL=1 makes every other null a table-edge bend specimen
-ALL = os.environ.get("DDSIM_TEST_ALL") == "1"
 CAUSES = {"hysteresis": MEMBRANE, "strain_stiffening": MEMBRANE, "anisotropy": MEMBRANE,
           "poisson_coupling": MEMBRANE, "rate_dependence": MEMBRANE, "heterogeneity": MEMBRANE + ["shear"],
           "force_sensor_offset": MEMBRANE, "time_offset": MEMBRANE}
-# the issue's null rate: at most 1 of 10 seeded effect-free datasets reports a finding (each takes
-# ~20 s: the screening finds nothing to fit)
-N_NULL = int(os.environ.get("DDSIM_TEST_NULL", "10"))
 # DDSIM_TEST_ONLY=cause,cause (with DDSIM_TEST_NULL=0) runs just those hidden causes, for development
 # (the seeds and magnitudes stay those of the whole run)
 ONLY = [c for c in os.environ.get("DDSIM_TEST_ONLY", "").split(",") if c]
@@ -65,7 +61,7 @@ def world(seed, effects, glitches=(), truth=None):
 
 
 def specimens():
-    base = yaml.safe_load((REPO / "config" / "config.yaml").read_text())["cloth_experiments"]
+    """The hidden-effect specimens (the nulls: tests/test_diagnose_null.py) and their experiments."""
     rng = np.random.default_rng(SEED)
     out = {}
     for i, (cause, exps) in enumerate(CAUSES.items()):
@@ -74,18 +70,15 @@ def specimens():
             continue
         out[f"hide-{cause}"] = ({"kind": "cloth", "world": world(100 + i, [eff]), "experiments": exps,
                                  "diagnose": ONE}, [eff])
-    for k in range(N_NULL):
-        exps = MEMBRANE if (k % 2 == 0 or not ALL) else BENDING
-        out[f"null-{k}"] = ({"kind": "cloth", "world": world(200 + k, []), "experiments": exps, "diagnose": {}}, [])
     two = [draw_effect("anisotropy", int(rng.integers(1 << 30))), draw_effect("hysteresis", int(rng.integers(1 << 30)))]
-    glitchy = [{"type": "force_dropout"}, {"type": "marker_loss"}]
     if not ONLY:
         # every frame (15 per test): on 10 of them, the anisotropy given the fitted friction gained
-        # 23% at z 1.9 (z 2.1 refitted), below the 2.5 bar; on all 15, 36% at z 3.9 (docs/diagnose.md)
+        # 23% at z 1.9 (z 2.1 refitted), below the 2.5 bar; on all 15, 36% at z 3.9 (docs/diagnose.md).
+        # The two best-screened candidates a round are fitted (a third, strain stiffening on the
+        # friction model, took a minute and gained nothing); bench_diagnose fits three
         out["two-effects"] = ({"kind": "cloth", "world": world(300, two), "experiments": MEMBRANE,
-                               "diagnose": {"frames_per_experiment": 0, "max_findings": 2}}, two)
-        out["null-glitches"] = ({"kind": "cloth", "world": world(400, [], glitchy), "experiments": MEMBRANE,
-                                 "diagnose": {}}, [])
+                               "diagnose": {"frames_per_experiment": 0, "max_findings": 2,
+                                            "max_candidates": 2}}, two)
         # the Wang tables as the baseline, on a measured anisotropic table (warp and weft differ)
         # with hidden hysteresis: the tables cover the anisotropy, the friction is named. Only the
         # best-screened candidate is fitted (each table fit with its cross-validation takes 1-3
@@ -101,24 +94,24 @@ def specimens():
         if cause in RUN:
             out[f"hide-{cause}"] = ({"kind": "cloth", "world": {**world(600 + i, [eff], truth=STIFF), "divisions": 40},
                                      "experiments": CLAMPED, "diagnose": {**ONE, "divisions": 10}}, [eff])
-    return out, {**base, **CLAMP_CATALOG}
+    return out, catalog()
 
 
-def snakemake(workdir, *targets, first=()):
-    return run_snakemake(workdir, *targets, timeout=3000, first=first)
+def catalog():
+    """The experiments the specimens name: the default config's and the tilting-clamp cantilevers."""
+    base = yaml.safe_load((REPO / "config" / "config.yaml").read_text())["cloth_experiments"]
+    return {**base, **CLAMP_CATALOG}
 
 
-@pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("diagnose")
-    specs, catalog = specimens()
+def diagnose_all(tmp, specs, catalog, first=()):
+    """Every specimen's diagnosis through one Snakemake run on `tmp` (the specimens named in
+    `first` start first); returns (tmp, specs, {specimen: diagnosis.json})."""
     cfg = {"seed": 1, "models": ["stvk"], "cloth_experiments": catalog,
            "diagnose": {"divisions": 6, "frames_per_experiment": 10},
            "specimens": {k: v[0] for k, v in specs.items()}}
     (tmp / "config.yaml").write_text(yaml.safe_dump(cfg))
     targets = [f"results/{s}/diagnosis.json" for s in specs]
-    # the two longest diagnoses (~4 and ~7 min) start first
-    r = snakemake(tmp, *targets, first=[t for t in targets if "/two-effects/" in t or "/wang-hysteresis/" in t])
+    r = run_snakemake(tmp, *targets, timeout=3000, first=[f"results/{s}/diagnosis.json" for s in first])
     assert r.returncode == 0, r.stderr[-5000:]
     docs = {s: json.loads((tmp / "results" / s / "diagnosis.json").read_text()) for s in specs}
     for s, d in docs.items():
@@ -127,6 +120,14 @@ def run(tmp_path_factory):
         print(f"{s}: hidden {hidden} ({[round(e['magnitude'], 3) for e in specs[s][1]]}) -> found {found} "
               f"in {d['seconds']:.0f} s")
     return tmp, specs, docs
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    specs, cat = specimens()
+    # the two longest diagnoses (~3 min each) start first
+    return diagnose_all(tmp_path_factory.mktemp("diagnose"), specs, cat,
+                        first=[s for s in ("two-effects", "wang-hysteresis") if s in specs])
 
 
 # cause -> reason, for a cause known to fall short (issue 3 stays open)
@@ -156,13 +157,6 @@ def test_hidden_cause_is_named_first_with_a_30_percent_gain(run, cause):
 
 
 @pytest.mark.slow
-def test_null_datasets_report_nothing(run):
-    _, specs, docs = run
-    flagged = [s for s in docs if s.startswith("null") and docs[s]["findings"]]
-    assert len(flagged) <= max(0, N_NULL // 10), {s: docs[s]["result"] for s in flagged}
-
-
-@pytest.mark.slow
 def test_two_effects_are_both_found(run):
     _, specs, docs = run
     if "two-effects" not in docs:
@@ -185,16 +179,6 @@ def test_the_wang_tables_as_baseline_name_the_hidden_friction(run):
     assert d["findings"][0]["gain"] >= 0.3
     assert d["final_model"]["parameters"]["friction"] > 0
     assert "C_uu" in d["final_model"]["parameters"]["curves"]
-
-
-@pytest.mark.slow
-def test_glitches_are_down_weighted_not_named(run):
-    _, _, docs = run
-    if "null-glitches" not in docs:
-        pytest.skip("DDSIM_TEST_ONLY names other causes: this specimen is not in the run (a developer option; CI runs all)")
-    d = docs["null-glitches"]
-    assert not d["findings"], d["result"]
-    assert d["robust"]["force_repairs"], "the misread force frame is not reported"
 
 
 @pytest.mark.slow

@@ -50,8 +50,9 @@ def specimens():
         eff = draw_effect(cause, int(rng.integers(1 << 30)), kind="solid")
         if cause not in CAUSES:
             continue
+        # the tests check the first finding: the diagnosis stops there (as the cloth's one-cause specimens)
         out[f"hide-{cause}"] = ({"kind": "solid", "world": world(600 + i, [eff]), "tetrahedralize": TET,
-                                 "diagnose": {}}, [eff])
+                                 "diagnose": {"max_findings": 1}}, [eff])
     out["null-0"] = ({"kind": "solid", "world": world(700, []), "tetrahedralize": TET, "diagnose": {}}, [])
     return out
 
