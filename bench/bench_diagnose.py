@@ -84,14 +84,14 @@ def main():
         tmp = Path(td)
         full = {}
         if not a.no_full:
-            # one full diagnosis, all four experiments, with a hidden hysteresis
+            # one full diagnosis, every experiment of EXPS, with a hidden hysteresis
             t0 = time.time()
             bundles = dataset(tmp / "full", 1, [draw_effect("hysteresis", 1)], list(EXPS), a.world, a.truth)
             t_rig = time.time() - t0
             for b in bases:
                 doc, _ = diagnose(bundles, cfgs[b])
                 full[b] = doc["seconds"]
-                print(f"full diagnosis from {b} (4 experiments, world {a.world} div, fit {a.divisions} div): "
+                print(f"full diagnosis from {b} ({len(EXPS)} experiments, world {a.world} div, fit {a.divisions} div): "
                       f"{doc['seconds']:.1f} s (rig {t_rig:.1f} s); goal < 600 s")
                 print(f"  baseline fit {doc['baseline']['fit_seconds']:.1f} s")
                 for rd in doc["rounds"]:
