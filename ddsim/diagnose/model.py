@@ -454,21 +454,12 @@ class Extended:
             return E, g, H
         M = self._strains(x)
         add_E, blocks = 0.0, []
-        for t in self.membrane:
+        density = self._history_density(fr, vi)
+        for t in self.membrane if (fr * self.h != 0.0 and self.prev is not None) or vi != 0.0 else ():
             eps, ge, he = M[id(t.measure)]
-            eps = eps - t.rest
-            w = t.weight
-            d1 = np.zeros_like(eps)
-            d2 = np.zeros_like(eps)
-            if fr * self.h != 0.0 and self.prev is not None:
-                c = np.tanh(self.prev[id(t)] / ABS_EPS)
-                add_E += fr * self.h * float(w @ (c * eps))
-                d1 += fr * self.h * w * c
-            if vi != 0.0:
-                de = eps - self.prev[id(t)]
-                add_E += 0.5 * vi / self.dt * float(w @ de ** 2)
-                d1 += vi / self.dt * w * de
-                d2 += vi / self.dt * w
+            e_add, d1, d2 = density(t, eps - t.rest)
+            add_E += e_add
+            d1, d2 = (np.broadcast_to(np.asarray(d, float), t.weight.shape) for d in (d1, d2))
             blocks.append((t.elems, d1[:, None] * ge,
                            (d2[:, None, None] * np.einsum("ni,nj->nij", ge, ge) + d1[:, None, None] * he)
                            if hessian else None))
