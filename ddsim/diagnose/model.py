@@ -445,17 +445,18 @@ class Extended:
         fr = s.friction if s.friction is not None else 0.0
         vi = s.viscosity if (s.viscosity is not None and self.dt and self.prev is not None) else 0.0
         po = s.poisson if s.poisson is not None else 0.0
-        if (fr * self.h != 0.0 or vi != 0.0) and po == 0.0 and isinstance(self.m, ClothModel):
+        history = (fr * self.h != 0.0 and self.prev is not None) or vi != 0.0     # friction or viscosity acts
+        if history and po == 0.0 and isinstance(self.m, ClothModel):
             # friction and viscosity are densities of the membrane strains: assembled with the
             # model's own (one Hessian; a separate sparse sum cost as much again)
             return self.m.energy(x, hessian=hessian, extra=self._history_density(fr, vi))
         E, g, H = self.m.energy(x, hessian=hessian)
-        if fr * self.h == 0.0 and vi == 0.0 and po == 0.0:
+        if not history and po == 0.0:
             return E, g, H
         M = self._strains(x)
         add_E, blocks = 0.0, []
         density = self._history_density(fr, vi)
-        for t in self.membrane if (fr * self.h != 0.0 and self.prev is not None) or vi != 0.0 else ():
+        for t in self.membrane if history else ():
             eps, ge, he = M[id(t.measure)]
             e_add, d1, d2 = density(t, eps - t.rest)
             add_E += e_add
