@@ -5,7 +5,7 @@ from each baseline (wang: the Wang et al. 2011 tables, docs/diagnose.md); --trut
 material (a shipped table such as 11oz-black-denim, or stvk_isotropic).
 
     .venv/bin/python bench/bench_diagnose.py [--causes all|hysteresis,...] [--seeds 3] [--null 10] [--two 3]
-        [--baselines stvk,wang] [--truth 11oz-black-denim] [--no-full]
+        [--baselines stvk,wang] [--truth 11oz-black-denim] [--no-full] [--full-exps stretch_warp,...]
         [--bend clamp|table_edge] [--bend-world 40] [--bend-divisions 10] [--bend-B 2e-4]
 
 The bending causes and every other null are bend datasets: by default the tests' cantilevers from a
@@ -42,6 +42,12 @@ EXPS = {"stretch_warp": {"type": "stretch", "direction": "warp", "role": "fit"},
         "bend_clamp_warp": {"type": "bend", "direction": "warp", "support": "clamp", "role": "fit"},
         "bend_clamp_weft": {"type": "bend", "direction": "weft", "support": "clamp", "role": "fit"}}
 BENDING = ("bending_nonlinearity", "bending_anisotropy")
+# the full diagnosis: membrane and bend tests together, the bend tests those the bending causes are
+# found on (a tilting clamp, stiff fabric, 40-division world fitted at 10). With the table-edge
+# bends beside them (all of EXPS) on the default fabric at 16/8, the baseline misfits those bends
+# in-family, its shear runs to 6.7 N/m (truth 75) and the stretch tests' friction column becomes a
+# wrinkling mode: even fitted, the friction gained 0.5% (docs/diagnose.md, Time)
+FULL = ["stretch_warp", "stretch_weft", "bend_clamp_warp", "bend_clamp_weft"]
 
 
 def dataset(tmp, seed, effects, names, divisions, truth="stvk_isotropic", bend_B=None):
@@ -70,6 +76,9 @@ def main():
     ap.add_argument("--baselines", default="stvk", help="comma list of baseline models (stvk, wang, ...)")
     ap.add_argument("--truth", default="stvk_isotropic", help="the world's material: stvk_isotropic or a table")
     ap.add_argument("--no-full", action="store_true", help="skip the timed full diagnosis")
+    ap.add_argument("--full-exps", default=",".join(FULL), help="experiments of the full diagnosis (names of EXPS)")
+    ap.add_argument("--full-world", type=int, default=40, help="world divisions of the full diagnosis")
+    ap.add_argument("--full-divisions", type=int, default=10, help="fitting grid of the full diagnosis")
     ap.add_argument("--bend", default="clamp", choices=["clamp", "table_edge"],
                     help="the bend tests of the bending causes and bend nulls (clamp: the tests' tilting clamp)")
     ap.add_argument("--bend-world", type=int, default=40, help="world divisions of the bend datasets")
@@ -84,22 +93,33 @@ def main():
         tmp = Path(td)
         full = {}
         if not a.no_full:
-            # one full diagnosis, every experiment of EXPS, with a hidden hysteresis
+            # one full diagnosis, stretch and bend tests, with a hidden hysteresis
             t0 = time.time()
-            bundles = dataset(tmp / "full", 1, [draw_effect("hysteresis", 1)], list(EXPS), a.world, a.truth)
+            fexps = [n for n in a.full_exps.split(",") if n]
+            has_bend = any(EXPS[n]["type"] == "bend" for n in fexps)
+            bundles = dataset(tmp / "full", 1, [draw_effect("hysteresis", 1)], fexps, a.full_world, a.truth,
+                              a.bend_B if has_bend else None)
             t_rig = time.time() - t0
             for b in bases:
-                doc, _ = diagnose(bundles, cfgs[b])
+                doc, _ = diagnose(bundles, {**cfgs[b], "divisions": a.full_divisions})
                 full[b] = doc["seconds"]
-                print(f"full diagnosis from {b} ({len(EXPS)} experiments, world {a.world} div, fit {a.divisions} div): "
-                      f"{doc['seconds']:.1f} s (rig {t_rig:.1f} s); goal < 600 s")
+                print(f"full diagnosis from {b} ({', '.join(fexps)}; world {a.full_world} div, fit {a.full_divisions} "
+                      f"div{f', B {a.bend_B:g} N m' if has_bend else ''}): {doc['seconds']:.1f} s (rig {t_rig:.1f} s); "
+                      "goal < 600 s")
                 print(f"  baseline fit {doc['baseline']['fit_seconds']:.1f} s")
                 for rd in doc["rounds"]:
                     for r in rd["candidates"]:
                         if r.get("tested"):
                             print(f"  round {rd['round']} {r['cause']:22s} fit+CV {r['fit_seconds']:.1f} s, "
                                   f"gain {r['heldout']['gain']:.1%}, {'kept' if r['significant'] else 'rejected'}")
-                print(f"  result: {doc['result']}")
+                for rd in doc["rounds"]:
+                    for n in rd.get("look_ahead") or []:
+                        print(f"  look-ahead after round {rd['round']}: {n['first']} + {n['second']}"
+                              + (f": pair gain {n['pair_gain']:.1%}, {n['first']} given {n['second']} "
+                                 f"{n['first_given_second_gain']:.1%}, {'accepted' if n['accepted'] else 'rejected'}"
+                                 if n["second"] else ""))
+                print(f"  result: {doc['result']} (hidden: hysteresis); "
+                      + ", ".join(f"{f['cause']} gain {f['gain']:.1%}" for f in doc["findings"]))
         causes = list(CAUSES) if a.causes == "all" else [c for c in a.causes.split(",") if c]
         hits = {(c, b): 0 for c in causes + ["null", "two"] for b in bases}
         extra = {(c, b): 0 for c in causes for b in bases}     # a further finding beside the one hidden
