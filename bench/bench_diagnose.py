@@ -112,7 +112,6 @@ def main():
                         if r.get("tested"):
                             print(f"  round {rd['round']} {r['cause']:22s} fit+CV {r['fit_seconds']:.1f} s, "
                                   f"gain {r['heldout']['gain']:.1%}, {'kept' if r['significant'] else 'rejected'}")
-                for rd in doc["rounds"]:
                     for n in rd.get("look_ahead") or []:
                         print(f"  look-ahead after round {rd['round']}: {n['first']} + {n['second']}"
                               + (f": pair gain {n['pair_gain']:.1%}, {n['first']} given {n['second']} "
