@@ -1,4 +1,4 @@
-"""The diagnosis' extended models: energies and sensitivities by finite differences, the Dahl state,
+"""The diagnosis' extended models: energies and sensitivities by finite differences, the friction state,
 the score statistic's null distribution, and the diagnosis json format."""
 import json
 
@@ -8,7 +8,7 @@ import pytest
 from ddsim.cloth.mesh import grid_mesh
 from ddsim.cloth.models import build_model
 from ddsim.diagnose.fitting import Evaluation, outlier_frames, score_statistic
-from ddsim.diagnose.model import Extended, baseline_spec, dahl_state, patch_field, scaled_model
+from ddsim.diagnose.model import Extended, baseline_spec, patch_field, play, scaled_model
 from ddsim.io.bundle_io import FormatError
 from ddsim.io.diagnosis import read_diagnosis, write_diagnosis
 
@@ -36,6 +36,12 @@ def _prev(ext, x):
     return ext.strain_snapshot(x)
 
 
+def _stick(ext, rng):
+    """Friction states inside (-1, 1), some of them on the slip limits."""
+    return {k: np.clip(rng.uniform(-1.3, 1.3, len(v)), -1, 1) for k, v in ext.strain_snapshot(
+        np.column_stack([ext.m.mesh.uv, np.zeros(ext.m.mesh.n_vertices)])).items()}
+
+
 @pytest.mark.parametrize("base,term", TERMS)
 def test_extended_energy_gradient_and_hessian_match_finite_differences(base, term):
     rng = np.random.default_rng(1)
@@ -46,7 +52,8 @@ def test_extended_energy_gradient_and_hessian_match_finite_differences(base, ter
     spec = spec.copy(**kw)
     x = _x(m, rng)
     base = scaled_model(m, spec)
-    ext = Extended(base, spec, h=0.7, dt=0.5, prev=_prev(Extended(base, spec), x + 1e-3 * rng.standard_normal(x.shape)))
+    ext0 = Extended(base, spec)
+    ext = Extended(base, spec, dt=0.5, prev=_prev(ext0, x + 1e-3 * rng.standard_normal(x.shape)), stick=_stick(ext0, rng))
     E, g, H = ext.energy(x)
     d = rng.standard_normal(x.shape)
     h = 1e-7
@@ -73,14 +80,15 @@ def test_friction_and_viscosity_assembled_with_the_model_equal_the_separate_sum(
     x = _x(m, rng)
     sm = scaled_model(m, spec)
     prev = _prev(Extended(sm, spec), x + 1e-3 * rng.standard_normal(x.shape))
-    fused = Extended(sm, spec, h=0.7, dt=0.5, prev=prev).energy(x)
-    apart = Extended(Opaque(sm), spec, h=0.7, dt=0.5, prev=prev).energy(x)
+    stick = _stick(Extended(sm, spec), rng)
+    fused = Extended(sm, spec, dt=0.5, prev=prev, stick=stick).energy(x)
+    apart = Extended(Opaque(sm), spec, dt=0.5, prev=prev, stick=stick).energy(x)
     assert fused[0] == pytest.approx(apart[0], rel=1e-12)
     assert np.allclose(fused[1], apart[1], rtol=1e-10, atol=1e-12 * np.abs(apart[1]).max())
     assert abs(fused[2] - apart[2]).max() <= 1e-10 * abs(apart[2]).max()
 
 
-@pytest.mark.parametrize("base,term", TERMS)
+@pytest.mark.parametrize("base,term", TERMS + [("stvk", "friction_strain"), ("wang", "friction_strain")])
 def test_effect_columns_are_the_parameter_derivative_of_the_gradient(base, term):
     rng = np.random.default_rng(2)
     m = _model(base)
@@ -88,11 +96,13 @@ def test_effect_columns_are_the_parameter_derivative_of_the_gradient(base, term)
     prev_x = x + 1e-3 * rng.standard_normal(x.shape)
 
     def grad(v):
-        kw = {"friction": {"friction": v}, "viscosity": {"viscosity": v}, "poisson": {"poisson": v},
+        kw = {"friction": {"friction": v}, "friction_strain": {"friction": 2.0, "friction_strain": 1e-3 * np.exp(v)},
+              "viscosity": {"viscosity": v}, "poisson": {"poisson": v},
               "patch": {"patch": {"amp": v, "center": np.array([0.025, 0.02]), "radius": 0.02}}}[term]
         spec = baseline_spec(base).copy(**kw)
         sm = scaled_model(m, spec)
-        ext = Extended(sm, spec, h=-0.4, dt=0.25, prev=Extended(sm, spec).strain_snapshot(prev_x))
+        ext0 = Extended(sm, spec)
+        ext = Extended(sm, spec, dt=0.25, prev=ext0.strain_snapshot(prev_x), stick=_stick(ext0, np.random.default_rng(5)))
         return ext, ext.energy(x, hessian=False)[1]
 
     v, h = 0.8, 1e-5
@@ -111,18 +121,26 @@ def test_neutral_extensions_leave_the_baseline_energy_unchanged(base):
     E0, g0, _ = Extended(scaled_model(m, spec), spec).energy(x)
     ext = spec.copy(friction=0.0, viscosity=0.0, poisson=0.0 if base == "stvk" else None,
                     patch={"amp": 0.0, "center": np.array([0.02, 0.02]), "radius": 0.01})
-    E1, g1, _ = Extended(scaled_model(m, ext), ext, h=1.0, dt=1.0, prev=Extended(m, ext).strain_snapshot(x)).energy(x)
+    e0 = Extended(m, ext)
+    E1, g1, _ = Extended(scaled_model(m, ext), ext, dt=1.0, prev=e0.strain_snapshot(x), stick=_stick(e0, rng)).energy(x)
     assert E1 == pytest.approx(E0, rel=1e-12) and np.allclose(g1, g0, rtol=1e-12, atol=1e-15)
 
 
-def test_dahl_state_follows_the_loading_direction_and_saturates():
-    load = np.concatenate([np.linspace(0, 1, 11), np.linspace(1, 0, 11)[1:]])
-    h = dahl_state(load, 0.15)
-    assert h[0] == 0 and h[10] > 0.95 and h[-1] < -0.95
-    assert np.all(np.diff(h[:11]) >= 0) and np.all(np.diff(h[10:]) <= 0)
-    assert np.all(np.abs(h) <= 1)
-    held = dahl_state(np.array([0, 1, 1, 1.0]), 0.15)
-    assert held[1] == held[2] == held[3]                  # no load change: the state stays
+def test_friction_state_is_a_play_operator_of_the_strain():
+    """Jenkins return mapping: it sticks over 2 e_s after a reversal, saturates at +-1 while the
+    strain keeps going, holds where the strain holds, and the same strain path gives the same loop."""
+    es = 1e-3
+    path = np.concatenate([np.linspace(0, 0.01, 21), np.linspace(0.01, 0, 21)[1:], np.linspace(0, 0.01, 21)[1:]])
+    u, out = np.zeros(1), []
+    for a, b in zip(path[:-1], path[1:]):
+        u, el = play(u, np.array([b - a]), es)
+        out.append(float(u[0]))
+    out = np.array(out)
+    assert np.all(np.abs(out) <= 1) and out[19] == 1.0 and out[39] == -1.0 and out[-1] == 1.0
+    assert out[20] == pytest.approx(1 - 0.5e-3 / es)              # one step back: elastic, stuck
+    held, el = play(np.array([0.3]), np.array([0.0]), es)
+    assert held[0] == 0.3 and el[0]
+    assert out[42] == pytest.approx(0.5) and out[43] == 1.0              # -1 -> 1 over 2 e_s = 4 steps
 
 
 def test_patch_field_is_one_inside_zero_outside():
@@ -237,7 +255,8 @@ def stretch_data_wang(stretch_bundle):
     return data, D.initial_spec(opts)
 
 
-@pytest.mark.parametrize("extra", [{}, {"friction": 0.5}, {"viscosity": 20.0}, {"poisson": 30.0},
+@pytest.mark.parametrize("extra", [{}, {"friction": 0.5}, {"friction": 0.5, "friction_strain": 5e-3}, {"viscosity": 20.0},
+                                   {"poisson": 30.0},
                                    {"poisson": -30.0, "ties": {"bend_weft": "bend_warp"}},   # untied stretch
                                    {"time_offset": 0.3}, {"bias": {"pull": 0.02}},
                                    {"patch": {"amp": 0.5, "center": np.array([0.05, 0.05]), "radius": 0.02}}])

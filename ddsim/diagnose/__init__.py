@@ -201,7 +201,7 @@ def patch_scan(data, spec, ev, weights, opts):
             from ddsim.diagnose.model import Extended, frame_bc
             st = data.streams[e.name]
             bcf = frame_bc(e, st, f, spec)
-            lu = factorize(e.scene.reduced_hessian(x, bcf, Extended(m, spec, h=float(st.dahl[f]))))
+            lu = factorize(e.scene.reduced_hessian(x, bcf, Extended(m, spec)))
             cols = []
             for r in radii:
                 for c in centres:
@@ -357,7 +357,7 @@ def swing_columns(data, spec, ev, e, f):
     st = data.streams[e.name]
     x = ev.sims[e.name].xs[f]
     bc = frame_bc(e, st, f, spec)
-    lu = factorize(sc.reduced_hessian(x, bc, Extended(scaled_model(sc.model, spec), spec, h=float(st.dahl[f]))))
+    lu = factorize(sc.reduced_hessian(x, bc, Extended(scaled_model(sc.model, spec), spec)))
     cols = []
     for k in sc.translating:
         F = np.asarray(bc.forces[k], float)
@@ -387,7 +387,7 @@ def force_errors(data, spec, ev, test):
             x = ev.sims[e.name].xs[f]
             bc = frame_bc(e, st, f, spec)
             y = sc.to_y(x, bc)
-            lu = factorize(sc.reduced_hessian(x, bc, Extended(base, spec, h=float(st.dahl[f]))))
+            lu = factorize(sc.reduced_hessian(x, bc, Extended(base, spec)))
             for j, k in enumerate(sc.translating):
                 i0 = 3 * len(sc.free) + 3 * j
                 F = np.asarray(bc.forces[k], float)

@@ -12,8 +12,8 @@ CAUSES = ("hysteresis", "strain_stiffening", "anisotropy", "poisson_coupling", "
           "bending_anisotropy", "rate_dependence", "heterogeneity", "force_sensor_offset", "time_offset")
 
 DESCRIPTIONS = {
-    "hysteresis": "Dahl-type internal friction in the membrane: friction stress s (N/m) whose sign follows "
-                  "the loading direction of the load program",
+    "hysteresis": "internal friction in the membrane: a Jenkins element per element and strain component, "
+                  "yield stress s (N/m) reached over a stick strain e_s (both fitted)",
     "strain_stiffening": "one more control point on the stretch curves at the largest strain reached",
     "anisotropy": "separate warp and weft stretch curves",
     "poisson_coupling": ("warp-weft coupling term k G_uu G_vv (N/m) in the membrane energy, fitted as "

@@ -11,6 +11,9 @@ from ddsim.diagnose.model import POISSON_RATIO_MAX, TRIAL_NEWTON_BUDGET, Spec, s
 
 FRAME_OUTLIER = 6.0        # a frame this many times the median frame residual is a glitch, not data
 HUBER = 3.0                # whitened residual beyond which a sample is down-weighted (Huber loss)
+# the friction element's stick strain: from a slider that slips at once to one that sticks over
+# a strain no stretch protocol here reaches
+STICK_BOUNDS = (1e-5, 0.05)
 LOG_BOUNDS = {"membrane": (np.log(1e-2), np.log(1e6)), "bending": (np.log(1e-12), np.log(1e2))}
 
 
@@ -123,9 +126,9 @@ def _bounds(spec: Spec):
         elif kind in ("friction", "viscosity"):      # dissipation is never negative
             lo.append(0.0)
             hi.append(np.inf)
-        elif kind == "friction_width":
-            lo.append(np.log(0.02))
-            hi.append(np.log(1.0))
+        elif kind == "friction_strain":
+            lo.append(np.log(STICK_BOUNDS[0]))
+            hi.append(np.log(STICK_BOUNDS[1]))
         elif kind == "poisson":                       # k^2 < k_uu k_vv, with a margin (model.POISSON_RATIO_MAX)
             lo.append(-POISSON_RATIO_MAX)
             hi.append(POISSON_RATIO_MAX)

@@ -8,10 +8,14 @@ and a score test on the baseline's residuals needs only the Jacobian columns the
 - ties: a curve tied to another (isotropic baseline: weft = warp) shares its parameters;
   untying it is the `anisotropy` / `bending_anisotropy` extension.
 - knots: an inserted control point (`strain_stiffening`, `bending_nonlinearity`).
-- friction s (N/m): internal friction of the membrane, a Dahl-type element whose state h in
-  [-1, 1] follows the loading direction of the measured load program; a stress s h sgn(eps)
-  per strain component: energy s h sum A tanh(eps_prev / e0) eps (the sign from the previous
-  frame, so the term adds no negative stiffness).
+- friction s (N/m), stick strain e_s: internal friction of the membrane, a Jenkins element per
+  element and strain component (a spring s / e_s in series with a slider of yield stress s, in
+  parallel with the elastic stress). Its normalized state u in [-1, 1] is a play operator of the
+  element's own strain, u = clip(u_prev + (eps - eps_prev) / e_s, -1, 1), and the stress s u is the
+  gradient of the convex incremental potential s e_s Phi(u_prev + (eps - eps_prev) / e_s),
+  Phi(y) = y^2 / 2 inside |y| <= 1, |y| - 1/2 beyond (return mapping, backward Euler). The
+  stress is linear in s at fixed u: the score test at s = 0 sees the play operator along the
+  current model's strains. The state starts at rest (u = 0, eps = 0) before the first frame.
 - viscosity eta (N s/m): Kelvin-Voigt stress eta d eps/dt, backward Euler between frames:
   energy eta / (2 dt) sum A (eps - eps_prev)^2 (the previous frame's simulated strain).
 - poisson k (N/m): the warp-weft coupling k G_uu G_vv the diagonalized St.VK leaves out, fitted
@@ -37,8 +41,9 @@ from ddsim.cloth.models import BENDING, MEMBRANE, ClothModel
 from ddsim.cloth.statics import FrameBC
 from ddsim.solve import SolveError, factorize
 
-ABS_EPS = 2e-3             # smoothing of |eps| in the friction term (strain)
-DAHL_WIDTH = 0.15          # Dahl state relaxes over this fraction of the experiment's peak load
+# initial stick strain e_s of the friction element: the strain over which a reversed element
+# sticks before it slips (fitted with s; the fit's bounds are fitting.STICK_BOUNDS)
+STICK_STRAIN = 2e-3
 POSITION_FLOOR = 1e-4      # m: residual scale when a bundle states no position noise
 PATCH_EDGE = 0.25          # smooth edge of the patch, as a fraction of its radius
 # bound on |rho| = |k| / sqrt(k_uu(0) k_vv(0)), a margin below 1: with k_uu = k_vv the softest
@@ -68,7 +73,7 @@ class Spec:
     values: dict
     ties: dict = field(default_factory=dict)         # slave curve -> master curve
     friction: float | None = None                    # None: the term is absent
-    friction_width: float = DAHL_WIDTH               # Dahl transition, fraction of the peak load (fitted with friction)
+    friction_strain: float = STICK_STRAIN            # stick strain e_s of the friction element (fitted with friction)
     viscosity: float | None = None
     poisson: float | None = None
     patch: dict | None = None                        # {"amp", "center" (2,), "radius"}
@@ -107,7 +112,7 @@ class Spec:
             if getattr(self, name) is not None:
                 out.append((name, None, 1))
         if self.friction is not None:
-            out.append(("friction_width", None, 1))
+            out.append(("friction_strain", None, 1))
         if self.patch is not None:
             out.append(("patch", None, 1))
         if self.bias is not None:
@@ -124,8 +129,8 @@ class Spec:
                 q.append([self.patch["amp"]])
             elif kind == "bias":
                 q.append([self.bias[key]])
-            elif kind == "friction_width":
-                q.append([np.log(self.friction_width)])
+            elif kind == "friction_strain":
+                q.append([np.log(self.friction_strain)])
             elif kind == "poisson":
                 q.append([self.poisson / poisson_scale(self)[0]])
             else:
@@ -142,8 +147,8 @@ class Spec:
                 out.patch["amp"] = float(v[0])
             elif kind == "bias":
                 out.bias[key] = float(v[0])
-            elif kind == "friction_width":
-                out.friction_width = float(np.exp(v[0]))
+            elif kind == "friction_strain":
+                out.friction_strain = float(np.exp(v[0]))
             elif kind == "poisson":
                 rho = float(v[0])
             else:
@@ -160,8 +165,8 @@ class Spec:
                 out += [f"log {key}[{j}]" for j in range(n)]
             elif kind == "bias":
                 out.append(f"bias {key} (N)")
-            elif kind == "friction_width":
-                out.append("log friction_width")
+            elif kind == "friction_strain":
+                out.append("log friction_strain")
             elif kind == "poisson":
                 out.append("poisson ratio")
             else:
@@ -177,7 +182,7 @@ class Spec:
             if getattr(self, name) is not None:
                 d[name] = float(getattr(self, name))
         if self.friction is not None:
-            d["friction_width"] = float(self.friction_width)
+            d["friction_strain"] = float(self.friction_strain)
         if self.poisson is not None:
             d["poisson_ratio"] = float(self.poisson / poisson_scale(self)[0])
         if self.patch is not None:
@@ -278,39 +283,18 @@ def baseline_spec(base, isotropic=True, bending_isotropic=True, values=None, tab
 @dataclass
 class Streams:
     """What the effect terms need of an experiment beyond ddsim.cloth.experiment: the cords by
-    name with their full-rate tension streams, the Dahl state per frame and the element centres."""
+    name with their full-rate tension streams and the frame times."""
     cords: list                  # (clip index, name, t (T,), tension (T,), direction (Tf, 3) at frames)
     times: np.ndarray            # (Tf,) frame times
-    dahl: np.ndarray             # (Tf,) Dahl state h at the default width
     tension_rate: list           # per cord: dT/dt at the frames
-    load: np.ndarray = None      # (T,) the full-rate load program (sum of cord tensions)
     fids: np.ndarray = None
-    peak: float = 0.0
-
-    def dahl_at(self, width):
-        """(h, dh/dlog width) at the frames for a transition `width` (fraction of the peak load)."""
-        if self.peak <= 0:
-            z = np.zeros(len(self.fids))
-            return z, z
-        h, dh = dahl_state(self.load, width * self.peak, derivative=True)
-        return h[self.fids], dh[self.fids]
 
 
-def dahl_state(load, width, derivative=False):
-    """Dahl friction state along a load program: h -> sgn(d load) exponentially over `width`;
-    with `derivative`, also dh/d(log width)."""
-    h, dh, out, dout = 0.0, 0.0, [0.0], [0.0]
-    for a, b in zip(load[:-1], load[1:]):
-        d = b - a
-        if abs(d) > 0:
-            s = np.sign(d)
-            e = np.exp(-abs(d) / width)
-            # d/dlogW of s - (s - h) e: dh e - (s - h) e |d| / W
-            dh = dh * e - (s - h) * e * abs(d) / width
-            h = s - (s - h) * e
-        out.append(h)
-        dout.append(dh)
-    return (np.asarray(out), np.asarray(dout)) if derivative else np.asarray(out)
+def play(u_prev, de, width):
+    """The friction element's normalized state after a strain step de: the play operator
+    clip(u_prev + de / width, -1, 1), and where it sticks (|y| <= 1; the Jenkins return mapping)."""
+    y = u_prev + de / width
+    return np.clip(y, -1.0, 1.0), np.abs(y) <= 1.0
 
 
 def streams_for(exp, bundle):
@@ -323,12 +307,7 @@ def streams_for(exp, bundle):
         T = np.asarray(cord.tension_N, float)
         cords.append((k, cord.name, t, T, np.asarray(cord.direction, float)[fids]))
         rates.append(np.gradient(T, t)[fids] if len(t) > 1 else np.zeros(len(fids)))
-    load = np.zeros(len(t))
-    for _, _, _, T, _ in cords:
-        load = load + np.abs(T)
-    peak = float(np.max(load)) if load.size else 0.0
-    h = dahl_state(load, DAHL_WIDTH * peak)[fids] if peak > 0 else np.zeros(len(fids))
-    return Streams(cords, t[fids], h, rates, load, np.asarray(fids), peak)
+    return Streams(cords, t[fids], rates, np.asarray(fids))
 
 
 def frame_bc(exp, st: Streams, f, spec: Spec):
@@ -394,14 +373,20 @@ def scaled_model(model: ClothModel, spec: Spec) -> ClothModel:
 
 
 class Extended:
-    """Energy of a frame: the (scaled) cloth model plus friction, viscosity and Poisson terms."""
+    """Energy of a frame: the (scaled) cloth model plus friction, viscosity and Poisson terms.
+    prev: the previous frame's strains per membrane term ({id(term): eps - rest}); stick: the
+    friction elements' states there ({id(term): u}); dstick: their sensitivities (n, nq)."""
 
-    def __init__(self, model: ClothModel, spec: Spec, h=0.0, dt=None, prev=None, dh=0.0, budget=None):
-        self.m, self.spec, self.h, self.dt, self.prev, self.dh = model, spec, h, dt, prev, dh
+    def __init__(self, model: ClothModel, spec: Spec, dt=None, prev=None, stick=None, dstick=None, budget=None):
+        self.m, self.spec, self.dt, self.prev, self.stick, self.dstick = model, spec, dt, prev, stick, dstick
         self.membrane = model.membrane_terms()
         # Scene.solve takes no iteration limit: the energy refuses Hessians beyond `budget` per solve
         # instead (None: no limit), which ends the Newton solve (a SolveError) and the trial with it
         self.budget, self.spent = budget, 0
+
+    @property
+    def _friction_on(self):
+        return bool(self.spec.friction) and self.prev is not None and self.stick is not None
 
     def _charge(self):
         self.spent += 1
@@ -417,19 +402,24 @@ class Extended:
         return cache
 
     def _history_density(self, fr, vi):
-        """(term, eps) -> the friction s h tanh(eps_prev/e0) eps and viscous eta/(2 dt) (eps - eps_prev)^2
-        densities (weighted: energy, first and second derivative in eps) of a membrane term."""
+        """(term, eps) -> the friction s e_s Phi(u_prev + (eps - eps_prev) / e_s) and viscous
+        eta/(2 dt) (eps - eps_prev)^2 densities (weighted: energy, first and second derivative in
+        eps) of a membrane term."""
         ids = {id(t) for t in self.membrane}
-        fh = fr * self.h if self.prev is not None else 0.0
+        fr = fr if self._friction_on else 0.0
+        es = self.spec.friction_strain
 
         def density(t, eps):
             if id(t) not in ids:
                 return None
             w, e_add, d1, d2 = t.weight, 0.0, 0.0, 0.0
-            if fh != 0.0:
-                c = np.tanh(self.prev[id(t)] / ABS_EPS)
-                e_add += fh * float(w @ (c * eps))
-                d1 = d1 + fh * w * c
+            if fr != 0.0:
+                y = self.stick[id(t)] + (eps - self.prev[id(t)]) / es
+                u, el = np.clip(y, -1.0, 1.0), np.abs(y) <= 1.0
+                phi = np.where(el, 0.5 * y * y, np.abs(y) - 0.5)
+                e_add += fr * es * float(w @ phi)
+                d1 = d1 + fr * w * u
+                d2 = d2 + (fr / es) * w * el
             if vi != 0.0:
                 de = eps - self.prev[id(t)]
                 e_add += 0.5 * vi / self.dt * float(w @ de ** 2)
@@ -445,7 +435,7 @@ class Extended:
         fr = s.friction if s.friction is not None else 0.0
         vi = s.viscosity if (s.viscosity is not None and self.dt and self.prev is not None) else 0.0
         po = s.poisson if s.poisson is not None else 0.0
-        history = (fr * self.h != 0.0 and self.prev is not None) or vi != 0.0     # friction or viscosity acts
+        history = (fr != 0.0 and self._friction_on) or vi != 0.0     # friction or viscosity acts
         if history and po == 0.0 and isinstance(self.m, ClothModel):
             # friction and viscosity are densities of the membrane strains: assembled with the
             # model's own (one Hessian; a separate sparse sum cost as much again)
@@ -496,26 +486,61 @@ class Extended:
         M = self._strains(x)
         return {id(t): M[id(t.measure)][1] for t in self.membrane}
 
+    def _stick(self, t, eps):
+        """The friction element's (state u, sticking mask, strain step) at strain eps of term t."""
+        de = eps - self.prev[id(t)]
+        u, el = play(self.stick[id(t)], de, self.spec.friction_strain)
+        return u, el, de
+
+    def stick_state(self, x):
+        """The friction elements' states after this frame, at its solution x (the return mapping)."""
+        M = self._strains(x)
+        return {id(t): self._stick(t, M[id(t.measure)][0] - t.rest)[0] for t in self.membrane}
+
+    def stick_sensitivity(self, x, dx, prev_grads, dx_prev, j_strain):
+        """du/dtheta (n, nq) of each friction element after this frame: sticking, du_prev + (deps -
+        deps_prev) / e_s - de / e_s dlog e_s; slipping, 0 (u = +-1). dx (3V, nq): this frame's
+        sensitivities; j_strain: the packed index of log e_s."""
+        M = self._strains(x)
+        es, out = self.spec.friction_strain, {}
+        for t in self.membrane:
+            eps, ge, _ = M[id(t.measure)]
+            _, el, de = self._stick(t, eps - t.rest)
+            _, _, dof = self.m._scatter(t.elems, None)
+            d = np.einsum("nk,nkq->nq", ge, dx[dof])
+            if dx_prev is not None and prev_grads is not None:
+                d = d - np.einsum("nk,nkq->nq", prev_grads[id(t)], dx_prev[dof])
+            d = self.dstick[id(t)] + d / es
+            d[:, j_strain] -= de / es
+            out[id(t)] = el[:, None] * d
+        return out
+
     def history_columns(self, x, prev_grads, dx_prev):
-        """(d g / d x_prev) dx_prev (3V, nq): the viscous term's dependence on the previous frame,
-        -eta/dt sum_e w_e ge_e (ge_prev_e . dx_prev_e)."""
+        """(d g / d history) d history / dtheta (3V, nq): the viscous and friction terms' dependence on
+        the previous frame's strains (-eta/dt sum_e w_e ge_e deps_prev_e) and on the friction
+        states (sum_e w_e s [stick] (du_prev - deps_prev / e_s) ge_e)."""
         s = self.spec
-        out = np.zeros((self.m.n_dof, dx_prev.shape[1]))
+        nq = (dx_prev.shape[1] if dx_prev is not None else
+              next(iter(self.dstick.values())).shape[1] if self.dstick else 0)
+        out = np.zeros((self.m.n_dof, nq))
         vi = s.viscosity / self.dt if (s.viscosity and self.dt) else 0.0
-        fr = s.friction * self.h if s.friction else 0.0
-        if (vi == 0.0 and fr == 0.0) or self.prev is None or prev_grads is None:
+        fr = s.friction if (self._friction_on and self.dstick is not None) else 0.0
+        have_prev = dx_prev is not None and prev_grads is not None
+        if (vi == 0.0 or not have_prev or self.prev is None) and fr == 0.0:
             return out
         M = self._strains(x)
         for t in self.membrane:
-            ge = M[id(t.measure)][1]
+            eps, ge, _ = M[id(t.measure)]
             _, _, dof = self.m._scatter(t.elems, None)
-            a = np.einsum("nk,nkq->nq", prev_grads[id(t)], dx_prev[dof])       # (n, nq)
-            # viscosity: d/dx_prev of eta/dt (eps - eps_prev) ge; friction: of s h tanh(eps_prev/e0) ge
-            coef = -vi * np.ones(len(t.weight))
+            a = np.einsum("nk,nkq->nq", prev_grads[id(t)], dx_prev[dof]) if have_prev else np.zeros((len(t.weight), nq))
+            rate = -vi * a if (vi and have_prev) else 0.0            # d(eta/dt (eps - eps_prev)) / dtheta
             if fr:
-                coef = coef + fr / ABS_EPS / np.cosh(self.prev[id(t)] / ABS_EPS) ** 2
-            contrib = (coef * t.weight)[:, None, None] * ge[:, :, None] * a[:, None, :]
-            np.add.at(out, dof.ravel(), contrib.reshape(-1, dx_prev.shape[1]))
+                _, el, _ = self._stick(t, eps - t.rest)
+                rate = rate + (fr * el)[:, None] * (self.dstick[id(t)] - a / s.friction_strain)
+            if np.isscalar(rate):
+                continue
+            contrib = (t.weight[:, None] * rate)[:, None, :] * ge[:, :, None]
+            np.add.at(out, dof.ravel(), contrib.reshape(-1, nq))
         return out
 
     def effect_columns(self, x):
@@ -533,14 +558,14 @@ class Extended:
 
         if s.friction is not None:
             pairs, wpairs = [], []
-            if self.prev is not None:
+            if self._friction_on or (self.prev is not None and self.stick is not None):
                 for t in self.membrane:
-                    _, ge, _ = M[id(t.measure)]
-                    unit = (t.weight * np.tanh(self.prev[id(t)] / ABS_EPS))[:, None] * ge
-                    pairs.append((t.elems, self.h * unit))
-                    wpairs.append((t.elems, s.friction * self.dh * unit))
+                    eps, ge, _ = M[id(t.measure)]
+                    u, el, de = self._stick(t, eps - t.rest)
+                    pairs.append((t.elems, (t.weight * u)[:, None] * ge))                 # d(s u)/ds
+                    wpairs.append((t.elems, (t.weight * s.friction * el * -de / s.friction_strain)[:, None] * ge))
             out["friction"] = col(pairs)
-            out["friction_width"] = col(wpairs)
+            out["friction_strain"] = col(wpairs)
         if s.viscosity is not None:
             pairs = []
             if self.dt and self.prev is not None:
@@ -600,13 +625,20 @@ def simulate(exp, st: Streams, spec: Spec, cache=None, jacobian=True, tol=1e-9, 
     sc = exp.scene
     xs, preds, Js = [], [], []
     x_prev = bc_prev = None
-    prev_strain = prev_grads = dx_prev = None
-    hs, dhs = st.dahl_at(spec.friction_width) if spec.friction is not None else (st.dahl, np.zeros(len(st.dahl)))
+    prev_strain = prev_grads = dx_prev = stick = dstick = None
+    fric = spec.friction is not None
+    if fric:                                # the friction elements start at rest, unstrained
+        terms = base.membrane_terms()
+        prev_strain = {id(t): np.zeros(len(t.weight)) for t in terms}
+        stick = {id(t): np.zeros(len(t.weight)) for t in terms}
+        dstick = {id(t): np.zeros((len(t.weight), nq)) for t in terms}
+        offsets = np.cumsum([0] + [n for _, _, n in layout])
+        j_strain = int(offsets[[k for k, _, _ in layout].index("friction_strain")])
     for f in range(exp.n_frames):
         bc = frame_bc(exp, st, f, spec)
         dt = float(st.times[f] - st.times[f - 1]) if f > 0 else None
-        model = Extended(base, spec, h=float(hs[f]), dt=dt if dt and dt > 0 else None, prev=prev_strain,
-                         dh=float(dhs[f]), budget=budget)
+        model = Extended(base, spec, dt=dt if dt and dt > 0 else None, prev=prev_strain, stick=stick,
+                         dstick=dstick, budget=budget)
         x0 = cache.get((exp.name, f)) if cache is not None else None
         fresh = initial_positions(exp, f, x_prev, bc_prev)
         try:
@@ -622,9 +654,14 @@ def simulate(exp, st: Streams, spec: Spec, cache=None, jacobian=True, tol=1e-9, 
         xs.append(x)
         preds.append(exp.predict(x))
         if jacobian and nq:
-            dp, dx_prev = _frame_jacobian(exp, st, f, spec, model, bc, x, layout, prev_grads, dx_prev)
+            dp, dx = _frame_jacobian(exp, st, f, spec, model, bc, x, layout, prev_grads, dx_prev)
             Js.append(dp)
-            prev_grads = model.strain_gradients(x) if (spec.viscosity or spec.friction) else None
+            if fric:
+                dstick = model.stick_sensitivity(x, dx, prev_grads, dx_prev, j_strain)
+            dx_prev = dx
+            prev_grads = model.strain_gradients(x) if (spec.viscosity or fric) else None
+        if fric:
+            stick = model.stick_state(x)
         prev_strain = model.strain_snapshot(x)
         x_prev, bc_prev = x, bc
     J = np.asarray(Js) if (jacobian and nq) else None
@@ -647,7 +684,7 @@ def _frame_jacobian(exp, st, f, spec, model, bc, x, layout, prev_grads=None, dx_
                 R[:, i:i + n] -= np.outer(sc.Bt @ ecols["poisson"], dk[key])
         elif kind == "poisson":
             R[:, i] = -(sc.Bt @ ecols[kind]) * dk["rho"]
-        elif kind in ("friction", "friction_width", "viscosity", "patch"):
+        elif kind in ("friction", "friction_strain", "viscosity", "patch"):
             R[:, i] = -(sc.Bt @ ecols[kind])
         else:
             for k, dF in fjac.get((kind, key), []):
