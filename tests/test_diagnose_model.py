@@ -143,6 +143,19 @@ def test_friction_state_is_a_play_operator_of_the_strain():
     assert out[42] == pytest.approx(0.5) and out[43] == 1.0              # -1 -> 1 over 2 e_s = 4 steps
 
 
+def test_gradient_columns_equal_the_reweighted_models_gradients():
+    """The patch scan's columns from one stress evaluation: each equals the energy gradient of the
+    model reweighted by its disc."""
+    rng = np.random.default_rng(6)
+    m = _model("stvk")
+    x = _x(m, rng)
+    discs = [((0.01, 0.02), 0.015), ((0.03, 0.03), 0.02), ((0.05, 0.0), 0.01)]
+    G = m.gradient_columns(x, lambda uv: np.column_stack([patch_field(uv, c, r) for c, r in discs]))
+    for j, (c, r) in enumerate(discs):
+        ref = m.reweighted(lambda uv: patch_field(uv, c, r)).energy(x, hessian=False)[1]
+        assert np.allclose(G[:, j], ref, rtol=1e-10, atol=1e-12 * np.abs(ref).max())
+
+
 def test_patch_field_is_one_inside_zero_outside():
     uv = np.array([[0.05, 0.05], [0.05, 0.058], [0.05, 0.09]])
     b = patch_field(uv, [0.05, 0.05], 0.01)
@@ -366,3 +379,25 @@ def test_a_round_whose_model_does_not_simulate_stops_with_its_reason(stretch_dat
            "rounds": [{"round": 1, "candidates": rows, "alpha": 0.01, "stopped": stopped}],
            "robust": {"threshold_sigma": 3.0, "n_downweighted": 0}}
     assert "Not screened: the current model does not simulate" in markdown(doc, [])
+
+
+@pytest.mark.parametrize("extra", [{}, {"friction": 0.5}])
+def test_screening_on_the_union_of_the_extensions_equals_one_simulation_each(stretch_data, extra):
+    """The candidates that only add parameters, screened on one simulation of their union, get the
+    statistics and dof that one simulation of each gives (also with a friction already fitted:
+    its history columns see the other terms at zero)."""
+    import ddsim.diagnose as D
+    from ddsim.diagnose.candidates import union
+    from ddsim.diagnose.fitting import evaluate
+    opts = D.settings({"divisions": 4})
+    spec = baseline_spec("stvk").copy(**extra)
+    spec.values["stretch_warp"] = np.array([150.0])
+    ev = evaluate(stretch_data, spec, stretch_data.masks())
+    w = {e.name: np.ones(e.weight.shape) for e in stretch_data.exps}
+    one, _ = D.screen(stretch_data, spec, ev, w, opts, set(), joint=False)
+    joint, exts = D.screen(stretch_data, spec, ev, w, opts, set(), joint=True)
+    _, added = union(spec, exts)
+    assert len(added) >= 4 and "strain_stiffening" not in added          # a knot changes a current curve
+    assert [r["cause"] for r in one] == [r["cause"] for r in joint]
+    for a, b in zip(one, joint):
+        assert a["dof"] == b["dof"] and a["statistic"] == pytest.approx(b["statistic"], rel=1e-6, abs=1e-8), a["cause"]

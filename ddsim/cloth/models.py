@@ -88,6 +88,21 @@ class ClothModel:
         terms = [replace(t, weight=t.weight * fn(self.mesh.uv[t.elems].mean(1))) for t in self.terms]
         return ClothModel(self.name, self.mesh, terms, self.curves, self.values, self.warp_angle, self._pattern)
 
+    def gradient_columns(self, x, fn):
+        """Energy gradients (3V, m) of the m models whose element weights are times fn(uv centres
+        (n, 2)) (n, m), column j for fn's column j: what reweighted(fn_j).energy(x)[1] gives, from
+        one evaluation of the element stresses."""
+        out = None
+        for t, eps, g, _ in self._groups(x, hessian=False):
+            _, d1, _ = self.curves[t.curve].basis(eps)
+            s1 = t.weight * (d1 @ np.asarray(self.values[t.curve]))
+            B = np.asarray(fn(self.mesh.uv[t.elems].mean(1)), float)
+            dof = self._scatter(t.elems, None)[2].ravel()
+            A = sp.csr_matrix((np.ones(len(dof)), (dof, np.arange(len(dof)))), shape=(self.n_dof, len(dof)))
+            col = A @ ((s1[:, None] * B)[:, None, :] * g[:, :, None]).reshape(len(dof), B.shape[1])
+            out = col if out is None else out + col
+        return out
+
     def _csr_pattern(self, groups):
         """The CSR structure of the Hessian summed over element groups (built once per group set):
         (indptr, indices, slot, nnz), slot the CSR position of every local Hessian entry in the

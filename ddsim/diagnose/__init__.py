@@ -25,7 +25,7 @@ from ddsim.cloth.models import build_model
 from ddsim.cloth import wang
 from ddsim.diagnose import candidates as cand
 from ddsim.diagnose import model as xmodel
-from ddsim.diagnose.fitting import Data, evaluate, levenberg_marquardt, log, score_statistic
+from ddsim.diagnose.fitting import Data, Evaluation, evaluate, levenberg_marquardt, log, score_statistic
 from ddsim.diagnose.model import (TRIAL_NEWTON_BUDGET, WANG_TABLE, Spec, baseline_spec, patch_field, scaled_model,
                                   sigma, streams_for)
 from ddsim.solve import factorize
@@ -202,12 +202,13 @@ def patch_scan(data, spec, ev, weights, opts):
             st = data.streams[e.name]
             bcf = frame_bc(e, st, f, spec)
             lu = factorize(e.scene.reduced_hessian(x, bcf, Extended(m, spec)))
-            cols = []
-            for r in radii:
-                for c in centres:
-                    bm = m.reweighted(lambda uv: patch_field(uv, c, r))
-                    cols.append(bm.energy(x, hessian=False)[1])
-            C = -(e.scene.Bt @ np.column_stack(cols))
+            if hasattr(m, "gradient_columns"):         # every disc's column from one stress evaluation
+                G = m.gradient_columns(x, lambda uv: np.column_stack(
+                    [patch_field(uv, c, r) for r in radii for c in centres]))
+            else:
+                G = np.column_stack([m.reweighted(lambda uv: patch_field(uv, c, r)).energy(x, hessian=False)[1]
+                                     for r in radii for c in centres])
+            C = -(e.scene.Bt @ G)
             dy = lu.solve(C)
             dx = np.asarray(e.scene.B @ dy).reshape(len(x), -1)
             dp = (e.S @ dx).reshape(e.S.shape[0], 3, -1)
@@ -231,9 +232,11 @@ def patch_scan(data, spec, ev, weights, opts):
             "map": lm.reshape(len(radii), g, g).tolist()}
 
 
-def screen(data, spec, ev_cur, weights, opts, done):
-    """Score statistic, dof and p-value of every applicable candidate not yet in the model."""
-    rows, exts = [], {}
+def screen(data, spec, ev_cur, weights, opts, done, joint=True):
+    """Score statistic, dof and p-value of every applicable candidate not yet in the model. With
+    `joint`, the candidates that only add parameters are screened on one simulation of their union
+    (candidates.union) instead of one each."""
+    rows, exts, pending = [], {}, []
     covered = set(cand.covers(spec))
     for cause in cand.CAUSES:
         if cause in covered or cause in done:
@@ -247,16 +250,31 @@ def screen(data, spec, ev_cur, weights, opts, done):
             exts[cause] = ext
             continue
         ext = cand.extend(cause, spec, data, ev_cur)
-        if ext is None:
-            continue
-        ev = evaluate(data, ext, data.masks(), weights)
-        if ev is None or ev.J is None:
-            continue
-        lm, k, _ = score_statistic_sets(ev, ev_cur)
+        if ext is not None:
+            exts[cause] = ext
+            pending.append(cause)
+    cols = {}
+    if joint and ev_cur.J is not None:
+        union, added = cand.union(spec, {c: exts[c] for c in pending})
+        if len(added) > 1:
+            ev_u = evaluate(data, union, data.masks(), weights)
+            if ev_u is not None and ev_u.J is not None:
+                at, i = {}, 0
+                for kind, key, n in union.layout():
+                    at[(kind, key)] = range(i, i + n)
+                    i += n
+                for c, entries in added.items():
+                    cols[c] = ev_u.J[:, [j for e in entries for j in at[e]]]
+    for cause in pending:
+        if cause in cols:
+            ev = Evaluation(ev_cur.r, np.hstack([ev_cur.J, cols[cause]]), {}, {}, [])
+        else:
+            ev = evaluate(data, exts[cause], data.masks(), weights)
+        lm, k = (score_statistic_sets(ev, ev_cur)[:2] if ev is not None and ev.J is not None else (0.0, 0))
         if k == 0:
+            exts.pop(cause)
             continue
         rows.append({"cause": cause, "statistic": lm, "dof": k, "p_value": float(stats.chi2.sf(lm, k))})
-        exts[cause] = ext
     rows.sort(key=lambda r: r["p_value"] if r["p_value"] > 0 else -r["statistic"] / r["dof"])
     return rows, exts
 

@@ -109,6 +109,36 @@ def _add_knot(spec, curves, level):
     return out
 
 
+def union(spec, exts):
+    """One model holding every extension in `exts` ({cause: extended spec}) that only adds
+    parameters to `spec` (an effect term, a load-cell bias, an untied curve) and the parameters
+    each adds: (joint spec, {cause: [(kind, key)]}). All are neutral at the current fit, so the
+    joint model simulates as `spec` does and its Jacobian holds every such candidate's columns
+    (a history term's columns do not depend on another term at zero). Extensions that change a
+    current parameter (a knot on a curve) or need a scan (the patch) are left out."""
+    base = spec.layout()
+    joint, added = spec.copy(), {}
+    for cause, ext in exts.items():
+        lay = ext.layout()
+        if ext.patch is not None or not set(base) <= set(lay) or any(
+                ext.curves[c] is not spec.curves[c] or not np.array_equal(ext.values[c], spec.values[c])
+                for c in spec.free_curves):
+            continue
+        for c in set(spec.ties) - set(ext.ties):                 # untied: its own copy of the master
+            joint.ties.pop(c, None)
+            joint.values[c] = np.array(ext.values[c], float)
+            joint.curves[c] = ext.curves[c]
+        for name in ("friction", "viscosity", "poisson", "time_offset"):
+            if getattr(spec, name) is None and getattr(ext, name) is not None:
+                setattr(joint, name, getattr(ext, name))
+        if spec.friction is None and ext.friction is not None:
+            joint.friction_strain = ext.friction_strain
+        if spec.bias is None and ext.bias is not None:
+            joint.bias = {**(joint.bias or {}), **ext.bias}
+        added[cause] = [(k, key) for k, key, n in lay if (k, key, n) not in base]
+    return joint, added
+
+
 def extend(cause, spec, data, ev):
     """The extended model for `cause` from the current `spec`, or None if it does not apply."""
     exps_of = lambda *t: [e for e in data.exps if e.type in t]  # noqa: E731
