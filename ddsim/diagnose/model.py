@@ -520,27 +520,22 @@ class Extended:
         the previous frame's strains (-eta/dt sum_e w_e ge_e deps_prev_e) and on the friction
         states (sum_e w_e s [stick] (du_prev - deps_prev / e_s) ge_e)."""
         s = self.spec
-        nq = (dx_prev.shape[1] if dx_prev is not None else
-              next(iter(self.dstick.values())).shape[1] if self.dstick else 0)
-        out = np.zeros((self.m.n_dof, nq))
+        out = np.zeros((self.m.n_dof, dx_prev.shape[1]))
         vi = s.viscosity / self.dt if (s.viscosity and self.dt) else 0.0
         fr = s.friction if (self._friction_on and self.dstick is not None) else 0.0
-        have_prev = dx_prev is not None and prev_grads is not None
-        if (vi == 0.0 or not have_prev or self.prev is None) and fr == 0.0:
+        if (vi == 0.0 and fr == 0.0) or self.prev is None or prev_grads is None:
             return out
         M = self._strains(x)
         for t in self.membrane:
             eps, ge, _ = M[id(t.measure)]
             _, _, dof = self.m._scatter(t.elems, None)
-            a = np.einsum("nk,nkq->nq", prev_grads[id(t)], dx_prev[dof]) if have_prev else np.zeros((len(t.weight), nq))
-            rate = -vi * a if (vi and have_prev) else 0.0            # d(eta/dt (eps - eps_prev)) / dtheta
-            if fr:
+            a = np.einsum("nk,nkq->nq", prev_grads[id(t)], dx_prev[dof])        # deps_prev / dtheta
+            rate = -vi * a                    # d(eta/dt (eps - eps_prev)) at fixed eps
+            if fr:                            # d(s u) through u_prev and eps_prev
                 _, el, _ = self._stick(t, eps - t.rest)
                 rate = rate + (fr * el)[:, None] * (self.dstick[id(t)] - a / s.friction_strain)
-            if np.isscalar(rate):
-                continue
             contrib = (t.weight[:, None] * rate)[:, None, :] * ge[:, :, None]
-            np.add.at(out, dof.ravel(), contrib.reshape(-1, nq))
+            np.add.at(out, dof.ravel(), contrib.reshape(-1, dx_prev.shape[1]))
         return out
 
     def effect_columns(self, x):
@@ -558,7 +553,7 @@ class Extended:
 
         if s.friction is not None:
             pairs, wpairs = [], []
-            if self._friction_on or (self.prev is not None and self.stick is not None):
+            if self.prev is not None and self.stick is not None:     # also at s = 0: the screening's column
                 for t in self.membrane:
                     eps, ge, _ = M[id(t.measure)]
                     u, el, de = self._stick(t, eps - t.rest)
