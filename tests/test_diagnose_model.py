@@ -128,7 +128,7 @@ def test_neutral_extensions_leave_the_baseline_energy_unchanged(base):
 
 def test_friction_state_is_a_play_operator_of_the_strain():
     """Jenkins return mapping: it sticks over 2 e_s after a reversal, saturates at +-1 while the
-    strain keeps going, holds where the strain holds, and the same strain path gives the same loop."""
+    strain keeps going, holds where the strain holds, and reloading from -1 reaches +1 after 2 e_s."""
     es = 1e-3
     path = np.concatenate([np.linspace(0, 0.01, 21), np.linspace(0.01, 0, 21)[1:], np.linspace(0, 0.01, 21)[1:]])
     u, out = np.zeros(1), []
