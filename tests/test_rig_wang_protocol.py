@@ -158,6 +158,30 @@ def test_drape_more_overhang_more_sag(tmp_path):
     assert np.nanmax(np.abs(z[on_table])) < 5 * NOISE["position_m"]
 
 
+def test_drape_rests_on_the_table_edge_and_does_not_sink_into_it(tmp_path, monkeypatch):
+    """The world mesh has a straight vertex column on the table edge in every test and on the
+    clamp's edge; that column, which carries the overhang, stays on the corner."""
+    states = {}
+    solve = WP.solve_tests
+
+    def keep(scene, loads, *a, **k):
+        states["x"] = solve(scene, loads, *a, **k)
+        return states["x"]
+
+    monkeypatch.setattr(WP, "solve_tests", keep)
+    b, _ = run(tmp_path, "drape", kind="drape", bias=0.0, noise=QUIET)
+    u = b.rest_uv[:, 0]
+    over = np.array(WP.DEFAULTS["overhangs_mm"]) * 1e-3
+    for line in WP.drape_lines(over):
+        assert np.sum(np.isclose(u, line, atol=1e-12)) == np.sum(u == 0.0)     # a whole column
+    assert u[b.clip("clamp").vertices].max() == pytest.approx(WP.PUSHER_DEPTH)
+    for f, s in enumerate(states["x"]):
+        edge = np.isclose(u, WP.STRIP[0] - over[f], atol=1e-12)
+        x = s.x[edge]
+        assert np.all(np.abs(x[:, 0]) < 1e-3) and np.all(x[:, 2] > -5e-5), (f, x[:, 0], x[:, 2])
+    assert np.nanmin(states["x"][-1].x[:, 2]) < -2e-3      # the overhang the column carries hangs
+
+
 def test_wang_table_truth_converges_at_the_heaviest_load(tmp_path):
     """The secant Wang table (ARCSim's reading) at 600 g bottom + 400 g per side, bias 45."""
     b, path = run(tmp_path, "gray", truth="gray-interlock", bias=45.0, noise=QUIET,

@@ -186,6 +186,34 @@ def test_a_bend_grid_has_a_vertex_row_on_the_table_edge_in_every_frame(tmp_path)
     assert max(np.min(np.abs(slope * plain + off + t[f, 0])) for f in range(b.n_frames)) > 3e-3
 
 
+def test_a_drape_edge_row_stays_on_the_corner(tmp_path):
+    """The row the clamp carries onto the table edge bears the overhang's weight: by the
+    nearer-face rule alone it sank a hair, was nearer the edge face than the top and slid
+    1-2.7 mm down the face (docs/cloth.md, "Why the drapes miss")."""
+    import ddsim.cloth.experiment as ex
+    from ddsim.cloth import wang as W
+    from ddsim.cloth.errors import simulate
+    from ddsim.io import read_bundle
+    from rig.virtual import capture
+    world = {"truth": {"table": "11oz-black-denim", "form": "energy"}, "seed": 3,
+             "noise": {"position_m": 0.0, "force_rel": 0.0}, "wang2011": {"drape_divisions": 16}}
+    capture({"name": "drape", "kind": "cloth", "world": world,
+             "experiment": {"name": "drape_0", "type": "drape", "bias_deg": 0.0, "role": "fit"}},
+            tmp_path / "d", progress=False)
+    b = read_bundle(tmp_path / "d")
+    curves = W.default_curves()
+    values = W.default_values(curves)
+    e = ex.build_experiment(b, lambda mesh, warp: W.build_wang(mesh, warp, curves, values), 16, conform_round=True)
+    sc = e.scene
+    xs = simulate(e, sc.model)
+    for f, x in enumerate(xs):
+        row = sc.edge_rows(e.frames[f])[0]
+        assert row.sum() >= 3, f
+        assert np.all(np.abs(x[row, 0] - b.supports[0].edge_point[0]) < 1e-3) and x[row, 2].min() > -1e-4, \
+            (f, x[row, 0], x[row, 2])
+    assert xs[-1][:, 2].min() < -2e-3                  # the overhang the row carries hangs
+
+
 def test_edge_lines_closer_than_a_quarter_cell_merge_into_one_grid_line():
     """A static clip's noisy poses over a table edge must not put a sliver row per frame."""
     from types import SimpleNamespace

@@ -23,6 +23,12 @@ import scipy.sparse as sp
 from ddsim.solve import SolveError, factorize, newton
 
 CONTACT_DEPTH = 2e-6   # m: penetration of a vertex resting on a support under its own weight
+# m: a vertex the moving clips carry onto a support's edge (the grid row of edge_lines) is pushed out
+# through the top at any depth while this near the edge face. By the nearer-face rule alone that row,
+# sinking a hair under the overhang, was nearer the face and slid 1-2.7 mm down it (docs/cloth.md,
+# "Why the drapes miss"); a band for every vertex let Newton iterates leave it.
+CORNER_BAND = 2e-3
+ON_EDGE = 1e-6         # m: a row this close to the edge, carried rigidly by the clips, is on it
 
 
 @dataclass
@@ -320,22 +326,42 @@ class Scene:
             f = np.asarray(bc.forces[k]) + clip.mass * g
             E -= float(f @ t)
             grad[v] -= f / len(v)
-        Ec, gc, blocks = self.contact(x)
+        Ec, gc, blocks = self.contact(x, self.edge_rows(bc))
         return E + Ec, grad + gc, blocks
 
-    def contact(self, x):
+    def edge_rows(self, bc: FrameBC) -> list:
+        """Per support, the vertices that the frame's moving clips (their translations), carrying the
+        sample rigidly, put on its edge (None for a support without an edge)."""
+        out = []
+        for s in self.supports:
+            on = None
+            if s.edge_point is not None:
+                on = np.zeros(len(self.rest_xyz), bool)
+                for k, clip in enumerate(self.clips):
+                    t = np.asarray(bc.poses[k])[:3, 3]
+                    if clip.driven or not np.any(t):
+                        continue
+                    on |= np.abs((self.rest_xyz + t - s.edge_point) @ s.edge_normal) < ON_EDGE
+            out.append(on)
+        return out
+
+    def contact(self, x, rows=None):
         """Supports are solids {d < 0, xi < 0} (table top d, edge face xi): a vertex inside is pushed
         out through the nearer face, penalty 1/2 k depth^2. The energy stays continuous across
-        the edge, which a plane switched off beyond the edge is not."""
+        the edge, which a plane switched off beyond the edge is not. `rows` (per support, from
+        edge_rows): the row on the edge is pushed out through the top while within CORNER_BAND
+        of the face, on either side (it rests on the corner)."""
         E, grad = 0.0, np.zeros_like(x)
         blocks = np.zeros((len(x), 3, 3))
-        for s in self.supports:
+        for i, s in enumerate(self.supports):
             depth = -((x - s.point) @ s.normal)
             normal = np.broadcast_to(s.normal, x.shape)
             if s.edge_point is not None:
                 side = -((x - s.edge_point) @ s.edge_normal)
-                use_edge = side < depth
-                depth = np.minimum(depth, side)
+                row = rows[i] if rows is not None and rows[i] is not None else np.zeros(len(x), bool)
+                held = row & (np.abs(side) < CORNER_BAND)
+                use_edge = (side < depth) & ~held
+                depth = np.where(held, depth, np.minimum(depth, side))
                 normal = np.where(use_edge[:, None], s.edge_normal, normal)
             pen = np.maximum(depth, 0.0)
             E += 0.5 * float(self.kc @ pen ** 2)

@@ -59,6 +59,10 @@ HANG = 1000.0                     # m: a weight hanging free pulls straight down
 STRIP = (0.2, 0.05)               # m, drape strip length (along u) x width (along v)
 PUSHER_DEPTH = 0.01               # m, the clamp holds this much of the rear end
 EDGE_POINT_SPACING = 0.01         # m between the labelled points of the side-view curve
+# The table's penalty: a vertex on the edge carries the overhang's weight, about overhang / cell
+# times its own, so world.TABLE_SAG (20 um under its own weight) sank the edge 0.5 mm into the table
+# at 48 divisions, a lowered, rounded edge (docs/cloth.md, "Why the drapes miss").
+DRAPE_TABLE_SAG = 5e-7            # m
 
 DEFAULTS = {
     "divisions": 64,              # world mesh divisions per side of the 400 mm sample
@@ -106,13 +110,18 @@ def material_uv(uv: np.ndarray, bias: float) -> np.ndarray:
     return uv @ np.array([[c, -s], [s, c]])
 
 
-def jittered_rect(nu: int, nv: int, size, rng: np.random.Generator):
-    """world.jittered_mesh on a size[0] x size[1] rectangle with nu x nv cells."""
-    g = [np.linspace(0.0, size[k], n + 1) for k, n in enumerate((nu, nv))]
+def jittered_rect(nu: int, nv: int, size, rng: np.random.Generator, u_lines=()):
+    """world.jittered_mesh on a size[0] x size[1] rectangle with nu x nv cells; `u_lines`: columns
+    at these u kept straight (no jitter along u), replacing the grid columns within 0.3 cells."""
     h = np.array([size[0] / nu, size[1] / nv])
-    uv = np.stack(np.meshgrid(*g, indexing="ij"), -1).reshape(-1, 2)
+    gu = np.linspace(0.0, size[0], nu + 1)
+    fixed = np.unique(np.asarray(u_lines, float))
+    if fixed.size:
+        gu = np.union1d(gu[np.min(np.abs(gu[:, None] - fixed[None]), axis=1) > 0.3 * h[0]], fixed)
+    uv = np.stack(np.meshgrid(gu, np.linspace(0.0, size[1], nv + 1), indexing="ij"), -1).reshape(-1, 2)
     jitter = rng.uniform(-0.25, 0.25, uv.shape) * h
     jitter[(uv == 0.0) | (uv == np.asarray(size))] = 0.0
+    jitter[np.isin(uv[:, 0], fixed), 0] = 0.0
     uv = uv + jitter
     tri = Delaunay(uv).simplices.astype(np.int64)
     a, b, c = uv[tri[:, 0]], uv[tri[:, 1]], uv[tri[:, 2]]
@@ -231,7 +240,14 @@ def marker_grid(P):
 def drape_scene(uv, mesh, material):
     X = np.column_stack([uv[:, 0] - STRIP[0], uv[:, 1] - STRIP[1] / 2, np.zeros(len(uv))])
     pusher = ClipBody("clamp", np.flatnonzero(uv[:, 0] <= PUSHER_DEPTH + 1e-12), "bar", 0.0, True)
-    return Scene(mesh, material, X, [pusher], [], table=True)
+    return Scene(mesh, material, X, [pusher], [], table=True, table_sag=DRAPE_TABLE_SAG)
+
+
+def drape_lines(overhangs_m):
+    """Material lines u on the table edge in some test (the world's table rests on each such
+    column: world.table_terms), and the clamp's edge. Without them a triangle across the edge cuts
+    its corner, and the fold lies up to a cell from the edge (1-2 mm between 30 and 60 divisions)."""
+    return [STRIP[0] - o for o in overhangs_m] + [PUSHER_DEPTH]
 
 
 TABLE = {"type": "plane", "point": np.zeros(3), "normal": np.array([0.0, 0.0, 1.0]),
@@ -331,7 +347,8 @@ def capture(spec: dict, out_dir, progress=True) -> Bundle:
         uv, tris = jittered_mesh(int(P["divisions"]), rng_mesh, size=SAMPLE)
     else:
         nu = int(P["drape_divisions"])
-        uv, tris = jittered_rect(nu, max(2, int(round(nu * STRIP[1] / STRIP[0]))), STRIP, rng_mesh)
+        lines = drape_lines(np.asarray(P["overhangs_mm"], float) * 1e-3)
+        uv, tris = jittered_rect(nu, max(2, int(round(nu * STRIP[1] / STRIP[0]))), STRIP, rng_mesh, lines)
     mesh = WorldMesh(material_uv(uv, bias), tris, material.density)
     material, noise_cfg = apply_effects(world.get("effects"), material, dict(world.get("noise", {})), mesh, seed)
     noise = {k: float(noise_cfg.get(k, 0.0)) for k in ("position_m", "force_rel", "force_offset_N")}

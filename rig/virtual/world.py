@@ -23,6 +23,7 @@ SIZE = 0.1                      # m, the sample is SIZE x SIZE
 GRAVITY = np.array([0.0, 0.0, -9.81])
 G_ABS = 9.81
 TABLE_SAG = 2e-5                # m, penetration of a vertex resting on the table under its own weight
+CORNER_BAND = 2e-3              # m, see table_terms
 RTOL = 1e-8                     # gradient tolerance (N) relative to the frame's total load (N)
 MAX_ITER = 60
 ROOT_ITER = 12                  # residual Newton iterations before a Picard step
@@ -179,13 +180,17 @@ def bending_energy(mesh: WorldMesh, material, x: np.ndarray, area=None) -> float
     return float(hinge_terms(mesh, material, theta, area)[0].sum())
 
 
-def table_terms(x: np.ndarray, k: np.ndarray):
+def table_terms(x: np.ndarray, k: np.ndarray, on_edge=None):
     """Penalty 1/2 k d^2 for vertices inside the table block x <= 0, z <= 0, d the depth below
     the nearer face. Away from the edge this is 1/2 k min(0, z)^2 on x <= 0 (the brief's
-    plane); near the edge it keeps the energy continuous when a vertex slides over the edge."""
+    plane); near the edge it keeps the energy continuous when a vertex slides over the edge.
+    `on_edge`: vertices the test puts on the edge (a mesh column there), pushed up while within
+    CORNER_BAND of the edge face on either side: by the nearer face alone such a vertex, sunk a
+    hair under the overhang's weight, slides down the face."""
     px, pz = -x[:, 0], -x[:, 2]
     inside = (px > 0) & (pz > 0)
-    use_z = inside & (pz <= px)
+    held = np.zeros(len(x), bool) if on_edge is None else on_edge & (np.abs(px) < CORNER_BAND) & (pz > 0)
+    use_z = held | (inside & (pz <= px))
     use_x = inside & ~use_z
     depth = np.where(use_z, pz, np.where(use_x, px, 0.0))
     energy = float(0.5 * (k * depth * depth).sum())
@@ -282,6 +287,7 @@ class Scene:
     cords: list[CordSpec]
     table: bool = False
     frame: "FrameSpec | None" = None
+    table_sag: float = TABLE_SAG   # m: a vertex's penetration under its own weight (the penalty's stiffness)
 
     def cord_points(self, i: int, states) -> np.ndarray:
         """(T, 3) point each frame where cord i pulls: its clip's anchor, or a frame's pin 2."""
@@ -328,7 +334,7 @@ class Solver:
         self.n = 3 * (len(free_v) + len(free_c))
         self.free_c = free_c
         self.mass_clip = np.array([clip.mass for clip in scene.clips])
-        self.k_table = mesh.mass * G_ABS / TABLE_SAG
+        self.k_table = mesh.mass * G_ABS / scene.table_sag
         self._elements()
 
     def _dofs(self, verts: np.ndarray) -> np.ndarray:
@@ -409,6 +415,16 @@ class Solver:
             x[clip.vertices] = scene.X[clip.vertices] @ R[c].T + t[c]
         return replace(state, x=x, t=t, R=R if turns else state.R)
 
+    def on_edge(self, load: Load) -> np.ndarray:
+        """Vertices that the fixed clips' translations, carrying the sample rigidly, put on the
+        table edge x = 0 (a mesh column there; a jittered mesh has none)."""
+        X, out = self.scene.X, np.zeros(len(self.scene.X), bool)
+        for c, clip in enumerate(self.scene.clips):
+            t = load.dirichlet[c]
+            if clip.fixed and clip.pivot is None and np.any(t):
+                out |= np.abs(X[:, 0] + t[0]) < 1e-9
+        return out
+
     def force_scale(self, load: Load) -> float:
         free_mass = self.scene.mesh.mass[self.vertex_base >= 0].sum() + self.mass_clip[self.free_c].sum()
         return max(G_ABS * load.gravity * free_mass + np.abs(load.tension).sum(), 1e-6)
@@ -438,7 +454,7 @@ class Solver:
         gv = -mesh.mass[:, None] * grav[None, :]
         diag = np.zeros_like(x)
         if scene.table:
-            Et, gt, dt = table_terms(x, self.k_table)
+            Et, gt, dt = table_terms(x, self.k_table, self.on_edge(load))
             E += Et
             gv = gv + gt
             diag = dt
@@ -663,7 +679,7 @@ class FrameSolver(Solver):
             owner[clip.vertices] = c
         if sorted(self.frame.bars) != list(range(len(scene.clips))):
             raise WorldError(f"{label}: every clip of a picture frame must be one of its bars")
-        self.full = Solver(Scene(mesh, scene.material, scene.X, [], [], scene.table), label)
+        self.full = Solver(Scene(mesh, scene.material, scene.X, [], [], scene.table, table_sag=scene.table_sag), label)
         self.full.bend_area = clip_bend_area(mesh, scene.clips)
         self.free_v = np.flatnonzero(owner < 0)
         self.free_dofs = (3 * self.free_v[:, None] + np.arange(3)).ravel()
