@@ -68,6 +68,57 @@ def test_table_contact_holds_the_sample():
     assert x[~on, 2].min() < -0.005                # the overhang sags
 
 
+def _corner_points(rng, n, band):
+    """Points near a table corner (edge along y at x = 0, top z = 0), kept clear by `margin` of
+    the contact's switches (the surfaces, the bisector side = depth, the band's limits)."""
+    margin = 2e-5
+    pts = []
+    while len(pts) < n:
+        p = rng.uniform([-4e-3, -0.01, -3e-3], [4e-3, 0.01, 1e-3])
+        side, depth = -p[0], -p[2]
+        if min(abs(side), abs(depth), abs(side - depth), abs(abs(side) - band)) > margin:
+            pts.append(p)
+    return np.array(pts)
+
+
+def test_the_corner_contact_derivatives_match_finite_differences():
+    """Fitter (Scene.contact with edge rows) and world (table_terms with on_edge): the gradient
+    is the energy's and the 3x3 blocks the gradient's, inside the corner band and outside it."""
+    from rig.virtual import world as Wd
+    from ddsim.cloth.statics import CORNER_BAND
+    rng = np.random.default_rng(4)
+    mesh = grid_mesh(0.1, 0.1, 6, 6)
+    V = mesh.n_vertices
+    X = np.column_stack([mesh.uv - 0.05, np.zeros(V)])
+    table = SupportPlane(np.zeros(3), np.array([0.0, 0.0, 1.0]), np.zeros(3), np.array([1.0, 0.0, 0.0]))
+    scene = Scene(build_model("stvk", mesh), X, 0.2 * mesh.vertex_areas(), [ClipBC(np.arange(6), False)], [table])
+    x = _corner_points(rng, V, CORNER_BAND)
+    rows = rng.random(V) < 0.5
+    k = scene.kc
+    fitter = lambda x: scene.contact(x, [rows])
+    world = lambda x: Wd.table_terms(x, k, rows)
+    h = 1e-8
+    for name, f in (("fitter", fitter), ("world", world)):
+        E, g, B = f(x)
+        B = B if B.ndim == 3 else np.einsum("vi,ij->vij", B, np.eye(3))   # the world's diagonal
+        assert E > 0 and np.any(B[rows] != 0) and np.any(B[~rows] != 0), name
+        for j in range(3):       # the energy is a sum over vertices: one shift of all of them per axis
+            d = np.zeros_like(x)
+            d[:, j] = h
+            Ep, gp, _ = f(x + d)
+            Em, gm, _ = f(x - d)
+            per = lambda y: np.array([f(np.where(np.arange(V)[:, None] == i, y, x))[0] for i in range(V)])
+            dE = (per(x + d) - per(x - d)) / (2 * h)
+            np.testing.assert_allclose(g[:, j], dE, rtol=1e-6, atol=1e-9 * k.max(), err_msg=f"{name} grad {j}")
+            np.testing.assert_allclose((gp - gm) / (2 * h), B[:, :, j], rtol=1e-6, atol=1e-6 * k.max(),
+                                       err_msg=f"{name} block {j}")
+    # the held row rests on the top wherever it is within the band: beyond the face, too
+    held = rows & (np.abs(x[:, 0]) < CORNER_BAND) & (x[:, 2] < 0)
+    for f in (fitter, world):
+        g = f(x)[1]
+        assert np.all(g[held, 0] == 0) and np.all(g[held, 2] < 0)
+
+
 def picture_frame(n=6, shear=75.0):
     """A 0.1 m square in a diamond in the x-z plane, its edges held by four hinged bars (pin 0 on
     top fixed, pin 2 below pulled by the cords of bar 1)."""
