@@ -59,10 +59,6 @@ HANG = 1000.0                     # m: a weight hanging free pulls straight down
 STRIP = (0.2, 0.05)               # m, drape strip length (along u) x width (along v)
 PUSHER_DEPTH = 0.01               # m, the clamp holds this much of the rear end
 EDGE_POINT_SPACING = 0.01         # m between the labelled points of the side-view curve
-# The table's penalty: a vertex on the edge carries the overhang's weight, about overhang / cell
-# times its own, so world.TABLE_SAG (20 um under its own weight) sank the edge 0.5 mm into the table
-# at 48 divisions, a lowered, rounded edge (docs/cloth.md, "Why the drapes miss").
-DRAPE_TABLE_SAG = 5e-7            # m
 
 DEFAULTS = {
     "divisions": 64,              # world mesh divisions per side of the 400 mm sample
@@ -240,7 +236,7 @@ def marker_grid(P):
 def drape_scene(uv, mesh, material):
     X = np.column_stack([uv[:, 0] - STRIP[0], uv[:, 1] - STRIP[1] / 2, np.zeros(len(uv))])
     pusher = ClipBody("clamp", np.flatnonzero(uv[:, 0] <= PUSHER_DEPTH + 1e-12), "bar", 0.0, True)
-    return Scene(mesh, material, X, [pusher], [], table=True, table_sag=DRAPE_TABLE_SAG)
+    return Scene(mesh, material, X, [pusher], [], table=True)
 
 
 def drape_lines(overhangs_m):

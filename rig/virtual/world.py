@@ -22,7 +22,10 @@ from ddsim.solve import SolveError, factorize, newton
 SIZE = 0.1                      # m, the sample is SIZE x SIZE
 GRAVITY = np.array([0.0, 0.0, -9.81])
 G_ABS = 9.81
-TABLE_SAG = 2e-5                # m, penetration of a vertex resting on the table under its own weight
+# m, penetration of a vertex resting on the table under its own weight. A vertex on the edge carries
+# about overhang / cell times its own weight: at 2e-5 the edge sank 0.5 mm into the table, a lowered,
+# rounded edge the fitters' rigid corner does not have (docs/cloth.md, "Why the drapes miss")
+TABLE_SAG = 5e-7
 CORNER_BAND = 2e-3              # m, see table_terms
 RTOL = 1e-8                     # gradient tolerance (N) relative to the frame's total load (N)
 MAX_ITER = 60
