@@ -76,7 +76,7 @@ def digest(b, decimals=None) -> str:
 BEFORE_EFFECTS = {
     ("stretch_warp", "syn"): "2dd39a9f77ce8952",
     ("stretch_warp", "gray-interlock"): "c3d9fc26b296c777",
-    ("bend_weft", "syn"): "c17ed643b519d595",
+    ("bend_weft", "syn"): "7bb848cff1979478",     # re-recorded: the stiff world table (world.TABLE_SAG 5e-7)
     ("corner_pull_2", "gray-interlock"): "0302427125910088",
 }
 
