@@ -102,7 +102,7 @@ def test_the_corner_contact_derivatives_match_finite_differences():
         E, g, B = f(x)
         B = B if B.ndim == 3 else np.einsum("vi,ij->vij", B, np.eye(3))   # the world's diagonal
         assert E > 0 and np.any(B[rows] != 0) and np.any(B[~rows] != 0), name
-        for j in range(3):       # the energy is a sum over vertices: one shift of all of them per axis
+        for j in range(3):    # a sum over vertices: the blocks from one shift of all of them, the gradient per vertex
             d = np.zeros_like(x)
             d[:, j] = h
             Ep, gp, _ = f(x + d)
