@@ -290,7 +290,6 @@ class Scene:
     cords: list[CordSpec]
     table: bool = False
     frame: "FrameSpec | None" = None
-    table_sag: float = TABLE_SAG   # m: a vertex's penetration under its own weight (the penalty's stiffness)
 
     def cord_points(self, i: int, states) -> np.ndarray:
         """(T, 3) point each frame where cord i pulls: its clip's anchor, or a frame's pin 2."""
@@ -337,7 +336,7 @@ class Solver:
         self.n = 3 * (len(free_v) + len(free_c))
         self.free_c = free_c
         self.mass_clip = np.array([clip.mass for clip in scene.clips])
-        self.k_table = mesh.mass * G_ABS / scene.table_sag
+        self.k_table = mesh.mass * G_ABS / TABLE_SAG
         self._elements()
 
     def _dofs(self, verts: np.ndarray) -> np.ndarray:
@@ -682,7 +681,7 @@ class FrameSolver(Solver):
             owner[clip.vertices] = c
         if sorted(self.frame.bars) != list(range(len(scene.clips))):
             raise WorldError(f"{label}: every clip of a picture frame must be one of its bars")
-        self.full = Solver(Scene(mesh, scene.material, scene.X, [], [], scene.table, table_sag=scene.table_sag), label)
+        self.full = Solver(Scene(mesh, scene.material, scene.X, [], [], scene.table), label)
         self.full.bend_area = clip_bend_area(mesh, scene.clips)
         self.free_v = np.flatnonzero(owner < 0)
         self.free_dofs = (3 * self.free_v[:, None] + np.arange(3)).ravel()
