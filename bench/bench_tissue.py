@@ -198,10 +198,10 @@ def coverage_dataset(seed, folder, world_elements=1500, tet_elements=1500, depth
                  "noise_scale": np.exp(np.median(chain[:, -2:], axis=0)), "acceptance": acc}
 
 
-def bench_coverage(n, **kw):
+def bench_coverage(n, seed0=1, **kw):
     import tempfile
     hits = {}
-    for seed in range(1, n + 1):
+    for seed in range(seed0, seed0 + n):
         with tempfile.TemporaryDirectory() as d:
             out, info = coverage_dataset(seed, d, **kw)
         row = []
@@ -228,12 +228,15 @@ if __name__ == "__main__":
     ap.add_argument("--no-refine", action="store_true", help="coverage: no discretization error term")
     ap.add_argument("--depth-stiffening", action="store_true",
                     help="coverage: the region model's secant-stiffening-with-depth term (E_rest = zero-depth limit)")
+    ap.add_argument("--depths", type=float, nargs="+", default=[0.002, 0.004], help="coverage: the pokes' depths, m")
+    ap.add_argument("--frames", type=int, default=2, help="coverage: fit.tissue.region_frames (shallowest frames per poke)")
+    ap.add_argument("--seed0", type=int, default=1, help="coverage: the first seed")
     ap.add_argument("--no-continuation", action="store_true",
                     help="data-driven solves without the fallback continuation from the constant-form interpolant")
     a = ap.parse_args()
     if a.coverage:
         bench_coverage(a.coverage, world_elements=a.world_elements, tet_elements=a.tet_elements, refine=not a.no_refine,
-                       stiffening=a.depth_stiffening)
+                       stiffening=a.depth_stiffening, depths=tuple(a.depths), frames=a.frames, seed0=a.seed0)
         raise SystemExit(0)
     kw = {"continuation": ()} if a.no_continuation else {}
     bench((10, 10, 3), solve_kw=kw)            # 1,800 elements
