@@ -5,12 +5,14 @@ tetrahedralize stage on a rig bundle's rest surface.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/bench_tissue.py [--large] [--bundle results/pillow/measured/poke_01]
         [--no-continuation]
-    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_tissue.py --coverage 20 [--world-elements 6000] [--depth-stiffening]
+    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_tissue.py --coverage 20 [--world-elements 6000]
+        [--no-depth-stiffening] [--depths 0.002 0.004 0.006] [--frames 3] [--seed0 1]
 
 --coverage N: N seeded virtual-rig datasets (rig.virtual.tissue: its own mesh, the foam pillow's
 stiffening neo-Hookean truth with its stiff inclusion, sensor noise), each fitted with the
 specimen-level region model (ddsim.tissue.regions, the inclusion's ellipsoid as the user's region)
-and its emcee posterior; prints how often the 90 % interval holds the truth (the truth's small-strain
+and its emcee posterior (the stage's defaults: three 30 mm pokes to 2, 4, 6 mm, the region model on
+the three frames with its stiffening-with-depth term); prints how often the 90 % interval holds the truth (the truth's small-strain
 E averaged over the region and over the rest, on the same quadrature) for E_rest, E_lump and the ratio.
 
 The meshes are boxes split into tets (a 120 x 120 x 60 mm pillow on a fixed plate); observations
@@ -149,8 +151,8 @@ def bench_tets(bundle_path, targets, epsilon_rel):
 COVERAGE_POKES = [("poke_01", [0.018, -0.015], 0.03), ("poke_02", [-0.02, 0.02], 0.03), ("poke_03", [0.02, 0.02], 0.03)]
 
 
-def coverage_dataset(seed, folder, world_elements=1500, tet_elements=1500, depths=(0.002, 0.004), epsilon_rel=1e-3,
-                     posterior=(16, 400, 150), frames=2, truth="foam_pillow", refine=True, per_frame=True, stiffening=False):
+def coverage_dataset(seed, folder, world_elements=1500, tet_elements=1500, depths=(0.002, 0.004, 0.006), epsilon_rel=1e-3,
+                     posterior=(16, 400, 150), frames=3, truth="foam_pillow", refine=True, per_frame=True, stiffening=True):
     """One seeded dataset through capture -> tetrahedralize -> homogeneous fit -> region posterior:
     {quantity: (ci90, median, fit, truth)} and timings; stiffening: the region model's depth
     stiffening term (regions.region_posterior)."""
@@ -226,17 +228,17 @@ if __name__ == "__main__":
                     help="coverage: the world's tet mesh (finer than the fitter's; 1,500 is ~1.37x stiffer than the split fit)")
     ap.add_argument("--tet-elements", type=int, default=1500)
     ap.add_argument("--no-refine", action="store_true", help="coverage: no discretization error term")
-    ap.add_argument("--depth-stiffening", action="store_true",
-                    help="coverage: the region model's secant-stiffening-with-depth term (E_rest = zero-depth limit)")
-    ap.add_argument("--depths", type=float, nargs="+", default=[0.002, 0.004], help="coverage: the pokes' depths, m")
-    ap.add_argument("--frames", type=int, default=2, help="coverage: fit.tissue.region_frames (shallowest frames per poke)")
+    ap.add_argument("--no-depth-stiffening", action="store_true",
+                    help="coverage: without the region model's secant-stiffening-with-depth term (fit.tissue.region_stiffening)")
+    ap.add_argument("--depths", type=float, nargs="+", default=[0.002, 0.004, 0.006], help="coverage: the pokes' depths, m")
+    ap.add_argument("--frames", type=int, default=3, help="coverage: fit.tissue.region_frames (shallowest frames per poke)")
     ap.add_argument("--seed0", type=int, default=1, help="coverage: the first seed")
     ap.add_argument("--no-continuation", action="store_true",
                     help="data-driven solves without the fallback continuation from the constant-form interpolant")
     a = ap.parse_args()
     if a.coverage:
         bench_coverage(a.coverage, world_elements=a.world_elements, tet_elements=a.tet_elements, refine=not a.no_refine,
-                       stiffening=a.depth_stiffening, depths=tuple(a.depths), frames=a.frames, seed0=a.seed0)
+                       stiffening=not a.no_depth_stiffening, depths=tuple(a.depths), frames=a.frames, seed0=a.seed0)
         raise SystemExit(0)
     kw = {"continuation": ()} if a.no_continuation else {}
     bench((10, 10, 3), solve_kw=kw)            # 1,800 elements

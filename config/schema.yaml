@@ -80,10 +80,10 @@ properties:
           stick: {description: "disc contact: stuck (true) or frictionless (false) tangentially", type: boolean, default: false}
           contact_margin: {description: "surface vertices within the disc radius plus this x the mean surface edge are under the disc", type: number, minimum: 0, default: 0.25}
           max_iter: {description: "iterations of the per-example Levenberg-Marquardt and of the region model's Gauss-Newton", type: integer, minimum: 1, default: 30}
-          region_frames: {description: "the shallowest touching frames per fitting bundle the region model is fitted to (the linear regime)", type: integer, minimum: 1, default: 2}
+          region_frames: {description: "the shallowest touching frames per fitting bundle the region model is fitted to (with region_stiffening, three depths pin its kappa down)", type: integer, minimum: 1, default: 3}
           depth_sigma_factor: {description: "region posterior: each frame's disc depth is uncertain by this x the bundle's position noise (the rig locates the probe by shaft markers); 0 = exact", type: number, minimum: 0, default: 1.0}
           region_refine: {description: "region posterior: estimate the fitting mesh's discretization error by one uniform split (8 x the elements) and sample its remainder", type: boolean, default: true}
-          region_stiffening: {description: "region posterior: a free kappa with each frame's moduli x exp(kappa depth / disc radius), so the region moduli are the zero-depth limit (covers a stiffening truth's E_rest, with intervals 2.7-4x wider; docs/tissue.md)", type: boolean, default: false}
+          region_stiffening: {description: "region posterior: a free kappa with each frame's moduli x exp(kappa depth / disc radius), so the region moduli are the zero-depth limit (a stiffening truth's E_rest: covered 19/20 on three depths, 2-5/20 without; docs/tissue.md)", type: boolean, default: true}
           regions:
             description: "regions whose small-strain stiffness (and ratio to the rest) the data-driven fit reports with 90 % credible intervals; default: the top 10 % of the fitted field"
             type: object

@@ -128,18 +128,18 @@ def test_fit_tissue_config_block():
 
 def test_region_intervals_cover_the_truth_on_virtual_rig_data(tmp_path):
     """Coverage on small specimens: three seeded virtual-rig pillows (the rig's own 3,000-element mesh,
-    finer than the ~900-tet fit; the foam truth with stiffening and its inclusion of ratio 4, sensor noise), three 30 mm pokes to 2
-    and 4 mm each, the inclusion's ellipsoid as the user's region. The truth in the model's terms is
-    the truth's small-strain E averaged over the region and over the rest (regions.truth_average).
-    Three seeds cannot measure a 90 % coverage, so this
-    guards against the old failure - the field-based ratio interval never held the truth - with a
-    bound that fails by chance in ~0.5 % of runs at the bench's per-seed rates (both missed 2/20,
-    one of them 2/20): at least 2 of the 6 ratio and E_lump intervals hold the truth; and the ratio's
-    interval must say something (within a factor 30). bench/bench_tissue.py --coverage 20 is the real
-    count. E_rest is not always covered (the foam stiffens between the frames and a coarse world is
-    stiffer than its nominal material: docs/tissue.md, Known limits), so its interval is held to
-    that bias instead: its geometric centre within 0.8-1.5 x the truth (seen: 0.97-1.25) and hi/lo
-    below 2.5 (seen: 1.5-1.7; the region_stiffening term's 3.5-4 would fail)."""
+    finer than the ~1,000-tet fit; the foam truth with stiffening and its inclusion of ratio 4, sensor
+    noise), three 30 mm pokes to 2, 4 and 6 mm each, the inclusion's ellipsoid as the user's region,
+    the stage's defaults (the region model on the three frames, with its stiffening-with-depth term).
+    The truth in the model's terms is the truth's small-strain E averaged over the region and over
+    the rest (regions.truth_average). Three seeds cannot measure a 90 % coverage, so this guards
+    against the old failures - the field-based ratio interval never held the truth, and E_rest's
+    interval held it on 2-5 of 20 bench datasets when the stiffening between frames was read as
+    linear - with bounds that hold at the bench's rates (bench/bench_tissue.py --coverage 20, the
+    real count; docs/tissue.md): at least 2 of the 6 ratio and E_lump intervals hold the truth
+    (seen 4), E_rest's at least 2 of 3 (seen 3) with its geometric centre within 0.8-1.25 x the
+    truth (seen 0.95-1.06) and hi/lo below 2.5 (seen 1.9-2.0); the ratio's interval must say
+    something (within a factor 30; seen 3.6-7.2)."""
     import sys
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bench"))
     from bench_tissue import coverage_dataset
@@ -154,5 +154,6 @@ def test_region_intervals_cover_the_truth_on_virtual_rig_data(tmp_path):
         ci, _, _, truth = out["E_rest"]
         rest.append((ci[0] / truth, ci[1] / truth))
     assert hits["ratio_lump_to_rest"] + hits["E_lump"] >= 2, hits
+    assert hits["E_rest"] >= 2, hits
     assert max(widths) < 30, widths
-    assert all(0.8 < np.sqrt(lo * hi) < 1.5 and hi / lo < 2.5 for lo, hi in rest), rest
+    assert all(0.8 < np.sqrt(lo * hi) < 1.25 and hi / lo < 2.5 for lo, hi in rest), rest

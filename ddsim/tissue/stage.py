@@ -34,10 +34,10 @@ DEFAULTS = {
     "stick": False,                  # disc contact: frictionless (False) or stuck (True) tangentially
     "contact_margin": 0.25,          # surface vertices within radius + this x the mean surface edge are under the disc (coarse meshes)
     "regions": None,                 # {name: {"center": [x, y, z], "radius": r | "radii": [a, b, c]}} (m); default: the stiff region
-    "region_frames": 2,              # shallowest touching frames per fitting bundle the region model is fitted to
+    "region_frames": 3,              # shallowest touching frames per fitting bundle the region model is fitted to
     "region_refine": True,           # region posterior: the mesh's discretization error from the once-split mesh
     "depth_sigma_factor": 1.0,       # region posterior: each frame's disc depth is uncertain by this x the position noise
-    "region_stiffening": False,      # region posterior: moduli x exp(kappa depth/radius), E = the zero-depth limit (wider intervals)
+    "region_stiffening": True,       # region posterior: moduli x exp(kappa depth/radius), E = the zero-depth limit
     "max_iter": 30,
     "posterior": {"walkers": 24, "steps": 600, "burn": 200},
 }
