@@ -139,7 +139,7 @@ def test_region_intervals_cover_the_truth_on_virtual_rig_data(tmp_path):
     real count; docs/tissue.md): at least 2 of the 6 ratio and E_lump intervals hold the truth
     (seen 4), E_rest's at least 2 of 3 (seen 3) with its geometric centre within 0.8-1.25 x the
     truth (seen 0.95-1.06) and hi/lo below 2.5 (seen 1.9-2.0); the ratio's interval must say
-    something (within a factor 30; seen 3.6-7.2)."""
+    something (within a factor 30; seen 2.8-7.2)."""
     import sys
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bench"))
     from bench_tissue import coverage_dataset
