@@ -90,6 +90,9 @@ def test_fit_json_is_small_and_the_field_sits_in_the_posterior_npz(foam):
     assert fld["log_E"].shape == (len(doc["field"]["examples"]), n) and fld["strain"].shape[1:] == (n, 6)
     post = read_posterior(foam["root"] / "fit" / "data_driven.posterior.npz")
     assert "field_log_E" in post and post["samples"].shape[1] == len(post["names"])
+    # the region model's stage: its parameters (kappa among them by default), then one depth offset per frame
+    st = next(s for s in doc["stages"] if s["stage"].startswith("region model"))
+    assert "depth_stiffening_kappa" in st["theta"] and len(st["depth_offsets_m"]) == len(st["frames"])
 
 
 def test_fitted_field_puts_the_inclusion_where_it_is(foam):

@@ -395,11 +395,12 @@ def _fit_data_driven(body, exps, q_h, s, result, seed, pc, t0, post_exps=None, s
         ref[key] = _ref(float(fit_vals[key][0]), smp, units,
                         at=f"specimen-level region model ({how}), small-strain Young's modulus")
     result["reference"] = ref
+    n_model = len(names) + 2 + int(rf.stiffening)         # the moduli, nu [and kappa]; then one depth offset per frame
     result["stages"].append({"stage": "region model (Gauss-Newton, linear FEM, shallow frames)",
                              "frames": [{"experiment": e.name, "frame": int(fr.index)} for e, fr in frames],
                              "iterations": rf.iterations,
-                             "theta": dict(zip(pnames, [float(v) for v in rf.theta[:len(names) + 2]])),
-                             "depth_offsets_m": [float(v) for v in rf.theta[len(names) + 2:]],
+                             "theta": dict(zip(pnames, [float(v) for v in rf.theta[:n_model]])),
+                             "depth_offsets_m": [float(v) for v in rf.theta[n_model:]],
                              "noise_scale_median": {"markers": float(np.exp(np.median(chain[:, -2]))),
                                                     "force": float(np.exp(np.median(chain[:, -1])))}})
     names_out = pnames
