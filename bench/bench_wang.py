@@ -11,7 +11,10 @@
    their 90 % intervals and how many are inside.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/bench_wang.py [--fabrics all|denim,ivory,...]
-        [--skip-cost] [--divisions 12] [--out DIR] [--data-only]
+        [--skip-cost] [--divisions 12] [--threads 2] [--out DIR] [--data-only]
+
+--threads: a stage's experiments simulated in that many worker processes (`ddsim fit --threads`,
+as make run's fit rule does with its 2 threads; the same bits as 1).
 """
 from ddsim.cli import one_blas_thread
 
@@ -116,7 +119,7 @@ def held_out_error(doc, paths, divisions):
     return out
 
 
-def fabric(out, table, angle_scale, divisions):
+def fabric(out, table, angle_scale, divisions, threads=2):
     from ddsim.wang_fit import run
     t = time.perf_counter()
     paths = generate(out, table, angle_scale)
@@ -124,7 +127,7 @@ def fabric(out, table, angle_scale, divisions):
     cfg = {"divisions": divisions, "frames_per_experiment": 0, "seed": 1}
     t = time.perf_counter()
     doc = run([paths[n] for n, _, _ in FIT], "wang", cfg, os.path.join(out, "wang.json"),
-              os.path.join(out, "wang.npz"), os.path.join(out, "plots"))
+              os.path.join(out, "wang.npz"), os.path.join(out, "plots"), threads=threads)
     total = time.perf_counter() - t
     held = held_out_error(doc, paths, divisions)
     truth = true_entries(table, angle_scale)
@@ -135,13 +138,14 @@ def fabric(out, table, angle_scale, divisions):
                 lo, hi = v["ci90"]
                 rows.append((k, truth[k], v["value"], lo, hi, lo <= truth[k] <= hi))
     return {"table": table, "angle_scale": angle_scale, "data_s": tgen, "fit_s": doc["fit_seconds"],
-            "posterior_s": doc["posterior"]["seconds"], "total_s": total, "doc": doc, "held": held, "rows": rows}
+            "posterior_s": doc["posterior"]["seconds"], "total_s": total, "threads": threads, "doc": doc, "held": held, "rows": rows}
 
 
 def report(res):
     doc = res["doc"]
     print(f"\n== {res['table']} (energy form, angle_scale {res['angle_scale']:g}) ==")
-    print(f"  fit {res['fit_s']:.0f} s + posterior {res['posterior_s']:.0f} s (data {res['data_s']:.0f} s)")
+    print(f"  fit {res['fit_s']:.0f} s + posterior {res['posterior_s']:.0f} s with {res['threads']} worker "
+          f"process(es) (data {res['data_s']:.0f} s)")
     for s in doc["stages"]:
         for lv in s.get("levels", []):
             print(f"  {s['stage']:8s} {lv['entries']:2d} entries: cost {lv['cost']:.4g} ({lv['status']}, "
@@ -168,6 +172,7 @@ if __name__ == "__main__":
     ap.add_argument("--divisions", type=int, default=12)
     ap.add_argument("--out", default=None, help="folder for the data and the fits (default: a temporary one)")
     ap.add_argument("--data-only", action="store_true")
+    ap.add_argument("--threads", type=int, default=2, help="worker processes of the fit (default 2)")
     a = ap.parse_args()
     if not a.skip_cost and not a.data_only:
         per_element_cost()
@@ -183,7 +188,7 @@ if __name__ == "__main__":
             generate(d, f, FABRICS[f])
             print(f"{f}: data in {time.perf_counter() - t:.0f} s", flush=True)
             continue
-        res = fabric(d, f, FABRICS[f], a.divisions)
+        res = fabric(d, f, FABRICS[f], a.divisions, a.threads)
         report(res)
         results.append(res)
     if results:

@@ -44,7 +44,7 @@ def cmd_fit(a):
         return
     if a.model == "wang":
         from ddsim.wang_fit import run
-        run(a.bundles, a.model, cfg, a.out, a.posterior, a.plots)
+        run(a.bundles, a.model, cfg, a.out, a.posterior, a.plots, threads=a.threads)
     else:
         from ddsim.fit import run
         run(a.bundles, a.model, cfg, a.out, a.posterior, a.plots, threads=a.threads)

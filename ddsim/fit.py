@@ -102,7 +102,7 @@ class Problem:
         self.n_evals += 1
         sig = self._signature()
         run = lambda e: self._experiment(e, q, vals, sig, jacobian)  # noqa: E731
-        if self.threads > 1 and len(self.experiments) > 1:
+        if self.threads > 1:
             parts = self._in_processes(q, vals, sig, jacobian)
         else:
             parts = [run(e) for e in self.experiments]
@@ -115,25 +115,38 @@ class Problem:
         """The experiments' evaluations in forked worker processes: experiments are independent (own
         scene, frames and cache keys), but threads gained only 1.17x (numpy's assembly holds the
         GIL). A worker holds the experiments as they were at the fork and gets with each call
-        what changes: the parameters, the frames' warm starts and predictors, the variable-
-        projection offset; the same arithmetic as in one process, so the same bits."""
+        what changes: the parameters, the frames' warm starts and predictors, the translation.
+        An experiment whose every frame has a cached solution starts each frame from its own, so
+        its frames are independent too and go out in `threads` runs of consecutive frames (three
+        biaxial samples on two workers would otherwise leave one idle a third of the time); one
+        without is solved in order, each frame from the previous. The projection and weighting are
+        done here on the gathered frames: the same arithmetic as in one process, so the same bits."""
         global _WORKER_EXPERIMENTS
         if self._pool is None:
             _WORKER_EXPERIMENTS = self.experiments
-            self._pool = multiprocessing.get_context("fork").Pool(min(self.threads, len(self.experiments)))
-        tasks = []
+            self._pool = multiprocessing.get_context("fork").Pool(self.threads)
+        tasks, owner = [], []
         for i, e in enumerate(self.experiments):
             keys = [(e.name, f) for f in range(e.n_frames)]
-            part = [{k: d[k] for k in keys if k in d} for d in (self.cache, self._at, self._tangent)]
-            tasks.append((i, self.curves, self.values, self.free, q, vals, sig, jacobian, *part, e.offset))
-        parts = []
-        for e, (r, J, cache, at, tangent, offset) in zip(self.experiments, self._pool.map(_worker_experiment, tasks)):
+            warm = all(k in self.cache for k in keys)
+            n = min(self.threads, e.n_frames) if warm else 1
+            for frames in np.array_split(np.arange(e.n_frames), n):
+                ks = [keys[f] for f in frames]
+                part = [{k: d[k] for k in ks if k in d} for d in (self.cache, self._at, self._tangent)]
+                tasks.append((i, self.curves, self.free, q, vals, sig, jacobian, frames.tolist(), *part, e.offset))
+                owner.append(i)
+        # the longest runs first (a frame's cost is about the same within an experiment)
+        order = sorted(range(len(tasks)), key=lambda t: -len(tasks[t][7]))
+        done = dict(zip(order, self._pool.map(_worker_frames, [tasks[t] for t in order], chunksize=1)))
+        gathered = {i: ([], []) for i in range(len(self.experiments))}
+        for t in range(len(tasks)):
+            R, Jf, cache, at, tangent = done[t]
             self.cache.update(cache)
             self._at.update(at)
             self._tangent.update(tangent)
-            e.offset = offset
-            parts.append((r, J))
-        return parts
+            gathered[owner[t]][0].extend(R)
+            gathered[owner[t]][1].extend(Jf)
+        return [self._combine(e, *gathered[i], jacobian) for i, e in enumerate(self.experiments)]
 
     def close(self):
         """Stop the worker processes (if any)."""
@@ -144,11 +157,16 @@ class Problem:
 
     def _experiment(self, e, q, vals, sig, jacobian):
         """One experiment's weighted residuals (and Jacobian rows), its frames solved in order."""
+        R, Jf = self._frames(e, q, vals, sig, jacobian, range(e.n_frames))
+        return self._combine(e, R, Jf, jacobian)
+
+    def _frames(self, e, q, vals, sig, jacobian, frames):
+        """Residuals (and Jacobian rows) of these frames of e, in order; a frame without a cached
+        solution starts from the previous frame's (which must then be among `frames`)."""
         model = e.scene.model.with_curves(self.curves, vals)
-        sigma = max(e.noise.get("position_m", 0.0), POSITION_FLOOR)
         x_prev = bc_prev = None
         R, Jf = [], []
-        for f in range(e.n_frames):
+        for f in frames:
             bc = e.frames[f]
             key = (e.name, f)
             x0 = self.cache.get(key)
@@ -165,6 +183,11 @@ class Problem:
                 dp, dx = self._frame_jacobian(e, model, bc, x, vals, return_dx=True)
                 self._tangent[key] = (sig, np.asarray(dx))
                 Jf.append(dp)
+        return R, Jf
+
+    def _combine(self, e, R, Jf, jacobian):
+        """An experiment's frames' residuals weighted (and translated, variable projection)."""
+        sigma = max(e.noise.get("position_m", 0.0), POSITION_FLOOR)
         R = np.asarray(R)
         W = e.weight / sigma ** 2
         if e.translation_invariant:
@@ -197,14 +220,14 @@ class Problem:
 _WORKER_EXPERIMENTS = None      # a worker's copy of the experiments (set before the fork)
 
 
-def _worker_experiment(task):
-    """One experiment's evaluation in a worker: (r, J, its cache, predictors, offset)."""
-    i, curves, values, free, q, vals, sig, jacobian, cache, at, tangent, offset = task
+def _worker_frames(task):
+    """Some frames of one experiment in a worker: (R, Jf, their cache, predictors)."""
+    i, curves, free, q, vals, sig, jacobian, frames, cache, at, tangent, offset = task
     e = _WORKER_EXPERIMENTS[i]
     e.offset = offset
-    p = Problem([e], curves, values, free, cache, _at=at, _tangent=tangent)
-    r, J = p._experiment(e, q, vals, sig, jacobian)
-    return r, J, p.cache, p._at, p._tangent, e.offset
+    p = Problem([e], curves, vals, free, cache, _at=at, _tangent=tangent)
+    R, Jf = p._frames(e, q, vals, sig, jacobian, frames)
+    return R, Jf, p.cache, p._at, p._tangent
 
 
 class BudgetExceeded(RuntimeError):

@@ -222,8 +222,10 @@ def subsample(e, n):
 LEVEL_FRAMES = (6, 12)
 
 
-def fit_wang(bundles, cfg, curves=None, progress=True):
-    """Fit the wang table to the fitting bundles: (result dict, experiments, cache, problems)."""
+def fit_wang(bundles, cfg, curves=None, progress=True, threads=1):
+    """Fit the wang table to the fitting bundles: (result dict, experiments, cache, problems). With
+    `threads` > 1 a stage's experiments are simulated in worker processes (ddsim.fit.Problem); the
+    last level's problems keep theirs for the posterior (close them: `close_problems`)."""
     t0 = time.time()
     curves = dict(curves) if curves else W.default_curves()
     start = W.default_values(curves)
@@ -266,20 +268,27 @@ def fit_wang(bundles, cfg, curves=None, progress=True):
             q_ref = np.concatenate([np.log(np.full(lev[c].n, float(np.exp(np.mean(np.log(start[c])))))) for c in free])
             p = WangProblem(use, dict(cur), values, free, cache, prior=prior_rows(cur, free, q_ref),
                             states=states if stage == "membrane" else None,
-                            monotone=bool(cfg.get("monotone_bending", False)))
-            factor = scale_search(p)[0] if prev is None else 1.0
+                            monotone=bool(cfg.get("monotone_bending", False)), threads=threads)
             # later levels start at the previous optimum: one box about it is enough (a coupling going
             # to its physical floor would otherwise re-centre the box again and again)
-            if cfg.get("wang_optimizer", "gauss-newton") == "ipopt":    # (fit.optimizer is the Miguel fits')
-                q, cost, st = optimize(p, int(cfg.get("max_iter", 40)), recentre=3 if prev is None else 1,
-                                       budget=int(cfg.get("budget", 40)), wall_time=float(cfg.get("wall_time_s", 600.0)))
-            else:
-                q, cost, st = gauss_newton(p, int(cfg.get("max_iter", 40)), int(cfg.get("budget", 40)))
-            values = p.values
-            if last:
-                p.evaluate(p.pack(), jacobian=False)  # leave the cache at the fitted entries
-            else:
-                p.forget()                             # the subsampled frames are not needed again
+            try:
+                factor = scale_search(p)[0] if prev is None else 1.0
+                if cfg.get("wang_optimizer", "gauss-newton") == "ipopt":    # (fit.optimizer is the Miguel fits')
+                    q, cost, st = optimize(p, int(cfg.get("max_iter", 40)), recentre=3 if prev is None else 1,
+                                           budget=int(cfg.get("budget", 40)), wall_time=float(cfg.get("wall_time_s", 600.0)))
+                else:
+                    q, cost, st = gauss_newton(p, int(cfg.get("max_iter", 40)), int(cfg.get("budget", 40)))
+                values = p.values
+                if last:
+                    p.evaluate(p.pack(), jacobian=False)  # leave the cache at the fitted entries
+                else:
+                    p.forget()                             # the subsampled frames are not needed again
+            except BaseException:
+                p.close()
+                close_problems(problems)
+                raise
+            if not last:
+                p.close()      # the next level's experiments carry new models: new workers
             hist.append({"entries": int(sum(lev[c].n for c in free)), "cost": cost, "start_factor": factor,
                          "frames": int(sum(e.n_frames for e in use)), "evaluations": p.n_evals, **st})
             log(f"  {hist[-1]['entries']} entries: cost {cost:.4g} ({st['status']}, {p.n_evals} simulations)")
@@ -293,6 +302,12 @@ def fit_wang(bundles, cfg, curves=None, progress=True):
              "divisions": divisions,
              "meta": {"bend_divisions": bend_div, "monotone_bending": bool(cfg.get("monotone_bending", False))}},
             exps, cache, problems)
+
+
+def close_problems(problems):
+    """Stop the worker processes of fit_wang's problems (if any)."""
+    for p in problems.values():
+        p.close()
 
 
 def parameters(curves, values):
@@ -435,7 +450,7 @@ def identifiability(post, nq, labels, q_mean):
     return entries, dirs
 
 
-def discretization_shift(p, bundles, cfg, divisions, factor=1.5):
+def discretization_shift(p, bundles, cfg, divisions, factor=1.5, threads=1):
     """The shift (log entries) of the fit from refining the fitting grid: one Gauss-Newton step of
     the same objective on a grid `factor` times finer, from the fit, extrapolated as the O(h^2) error
     of linear triangles (Richardson: shift / (1 - factor^-2)). A bias common to every test, which
@@ -447,18 +462,21 @@ def discretization_shift(p, bundles, cfg, divisions, factor=1.5):
     factory = lambda mesh, warp: W.build_wang(mesh, warp, curves, values)  # noqa: E731
     fine = [build_experiment(by_name[e.name], factory, int(round(factor * divisions[e.name])),
                              _frame_step(cfg, bundles), conform_round=True) for e in p.experiments]
-    pf = WangProblem(fine, curves, values, p.free, {}, prior=p.prior, states=p.states, monotone=p.monotone)
-    r, J = pf.evaluate(p.pack(), True)
+    pf = WangProblem(fine, curves, values, p.free, {}, prior=p.prior, states=p.states, monotone=p.monotone,
+                     threads=threads)
+    try:
+        r, J = pf.evaluate(p.pack(), True)
+    finally:
+        pf.close()
     A = J.T @ J
     d = -np.linalg.solve(A + 1e-12 * np.trace(A) / len(A) * np.eye(len(A)), J.T @ r)
     return d / (1.0 - factor ** -2)
 
 
-def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
-    """`ddsim fit --model wang`: fit, posterior, identifiability, fit json, posterior npz, plots."""
-    from ddsim.cloth.errors import experiment_errors
-    from ddsim.io import read_bundle, write_fit, write_posterior
-    from ddsim.posterior import linearize
+def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir, threads=1):
+    """`ddsim fit --model wang`: fit, posterior, identifiability, fit json, posterior npz, plots;
+    `threads`: a stage's experiments simulated in that many worker processes (the same bits)."""
+    from ddsim.io import read_bundle
 
     if model_name != "wang":
         raise ValueError(f"ddsim.wang_fit fits the wang model, not {model_name!r}")
@@ -466,7 +484,18 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
     fitb = [b for b in bundles if b.experiment.get("role", "fit") == "fit"]
     if not fitb:
         raise ValueError(f"no fitting experiment among {', '.join(map(str, bundle_paths))} (experiment.role 'fit')")
-    result, exps, cache, problems = fit_wang(fitb, cfg)
+    result, exps, cache, problems = fit_wang(fitb, cfg, threads=threads)
+    try:
+        return _posterior_and_write(result, exps, cache, problems, fitb, cfg, out, posterior_out, plots_dir, threads)
+    finally:
+        close_problems(problems)
+
+
+def _posterior_and_write(result, exps, cache, problems, fitb, cfg, out, posterior_out, plots_dir, threads):
+    """run's second half: the posterior per stage (linearized at the fit), the outputs."""
+    from ddsim.cloth.errors import experiment_errors
+    from ddsim.io import write_fit, write_posterior
+    from ddsim.posterior import linearize
     curves, values = curves_from_fit(result)
     t_post = time.time()
     pc = cfg.get("posterior", {})
@@ -493,7 +522,7 @@ def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir):
             divs = {e.name: grid_divisions(e.type, result["divisions"], result["meta"]["bend_divisions"])
                     for e in sel}
             try:
-                bias = discretization_shift(p, fitb, cfg, divs)
+                bias = discretization_shift(p, fitb, cfg, divs, threads=threads)
             except SolveError as err:
                 # the check is a refinement of the posterior; the fit stands without it
                 bias, skipped = None, f"skipped: the refined grid does not simulate ({err})"

@@ -111,7 +111,7 @@ def wang_noisy(tmp_path_factory):
                  "experiment": {"name": name, "type": kind, "bias_deg": bias, "role": "fit"}}, tmp / name, progress=False)
         paths.append(str(tmp / name))
     cfg = {"divisions": 8, "max_iter": 25, "budget": 30, "seed": 2, "posterior": {"samples": 1000}}
-    doc = run(paths, "wang", cfg, tmp / "wang.json", tmp / "wang.npz", tmp / "plots")
+    doc = run(paths, "wang", cfg, tmp / "wang.json", tmp / "wang.npz", tmp / "plots", threads=2)
     return doc
 
 
@@ -205,6 +205,8 @@ def test_moment_tangent_rows_are_the_bending_tangent_and_the_penalty_is_active_o
 
 
 def test_a_refined_grid_that_does_not_simulate_skips_the_grid_term_and_says_so(fitted, monkeypatch):
+    """... and the same fit in two worker processes (`threads`) gives the serial fit's entries bit
+    for bit (the posterior's settings differ, the fit does not depend on them)."""
     import ddsim.wang_fit as wf
     from ddsim.solve import SolveError
 
@@ -215,7 +217,13 @@ def test_a_refined_grid_that_does_not_simulate_skips_the_grid_term_and_says_so(f
     paths = [str(tmp / n) for n in EXPERIMENTS]
     cfg = {"divisions": 6, "max_iter": 25, "budget": 30, "seed": 3,
            "posterior": {"samples": 200, "discretization_check": True}}
-    run(paths, "wang", cfg, tmp / "skip.json", tmp / "skip.npz", tmp / "skip_plots")
-    ident = read_fit(tmp / "skip.json")["identifiability"]
+    run(paths, "wang", cfg, tmp / "skip.json", tmp / "skip.npz", tmp / "skip_plots", threads=2)
+    doc = read_fit(tmp / "skip.json")
+    serial = fitted[1]
+    assert {c: v["values"] for c, v in doc["parameters"].items()} == \
+        {c: v["values"] for c, v in serial["parameters"].items()}
+    assert [lv["cost"] for s in doc["stages"] for lv in s.get("levels", [])] == \
+        [lv["cost"] for s in serial["stages"] for lv in s.get("levels", [])]
+    ident = doc["identifiability"]
     assert ident["membrane"]["discretization_check"].startswith("skipped: the refined grid does not simulate")
     assert all("discretization_log" not in e for e in ident["membrane"]["entries"].values())
