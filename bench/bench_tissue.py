@@ -151,7 +151,7 @@ def bench_tets(bundle_path, targets, epsilon_rel):
 COVERAGE_POKES = [("poke_01", [0.018, -0.015], 0.03), ("poke_02", [-0.02, 0.02], 0.03), ("poke_03", [0.02, 0.02], 0.03)]
 
 
-def coverage_dataset(seed, folder, world_elements=1500, tet_elements=1500, depths=(0.002, 0.004, 0.006), epsilon_rel=1e-3,
+def coverage_dataset(seed, folder, world_elements=6000, tet_elements=1500, depths=(0.002, 0.004, 0.006), epsilon_rel=1e-3,
                      posterior=(16, 400, 150), frames=3, truth="foam_pillow", refine=True, per_frame=True, stiffening=True):
     """One seeded dataset through capture -> tetrahedralize -> homogeneous fit -> region posterior:
     {quantity: (ci90, median, fit, truth)} and timings; stiffening: the region model's depth
