@@ -11,6 +11,7 @@ from ddsim import plots
 from ddsim.cloth.errors import experiment_errors
 from ddsim.cloth.experiment import WANG_TYPES, build_experiment, fitting_grid
 from ddsim.fit import model_from_fit
+from ddsim.wang_fit import drape_jitter
 
 COLORS = {"spring": "C1", "soft_constraints": "C2", "stvk": "C0", "wang": "C3"}
 
@@ -50,7 +51,7 @@ def run(fit_paths, bundle_paths, out, plots_dir):
         for b in bundles:
             div, conform = fit_grid(fit, b.experiment.get("type"))
             exp = build_experiment(b, lambda mesh, warp, fit=fit: model_from_fit(fit, mesh, warp), div,
-                                   conform_round=conform)
+                                   conform_round=conform, jitter_seed=drape_jitter(fit.get("meta", {}), b))
             log(f"{fit['model']} on {exp.name}")
             err, xs = experiment_errors(exp, exp.scene.model)
             rows.append({"model": fit["model"], "experiment": exp.name, "held_out": exp.role != "fit",

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ddsim.cloth import wang as W
-from ddsim.cloth.experiment import build_experiment, fitting_grid
+from ddsim.cloth.experiment import build_experiment, fitting_grid, mesh_seed
 from ddsim.fit import Problem, _frame_step, gauss_newton, optimize, scale_search, strain_range
 from ddsim.solve import SolveError
 
@@ -49,6 +49,18 @@ def log(msg):
 def grid_divisions(exp_type, divisions, bend_divisions):
     """Fitting-grid divisions of an experiment type (the wang fit conforms every grid to round clips)."""
     return fitting_grid(exp_type, divisions, bend_divisions)[0]
+
+
+def drape_jitter(meta, bundle, realization=0):
+    """The jitter seed of a bundle's fitting mesh in a wang fit (None: the grid). The drapes are
+    fitted on jittered meshes (`drape_mesh: jittered`, the default): on a grid every hinge of a fold
+    along a grid line lies on that line, so a drape there bends with one row of the table, while on
+    the world's (or any) irregular mesh all directions take part; fitted on the 24-division grid
+    the kappa-60 entries of a convex table came out 12-20 % high against a 30-division world, and
+    finer grids (36, 48) did not close it (docs/cloth.md)."""
+    if bundle.experiment.get("type") != "drape" or meta.get("drape_mesh", "grid") != "jittered":
+        return None
+    return mesh_seed(int(meta.get("mesh_seed", 0)), bundle.experiment["name"], realization)
 
 
 def entry_labels(curves, names):
@@ -239,9 +251,10 @@ def fit_wang(bundles, cfg, curves=None, progress=True, threads=1):
     # those of the Miguel fitter (ddsim.cloth.experiment.fitting_grid), so that both families are
     # compared on one discretization (Miguel's 100 mm bend sample keeps `divisions`)
     bend_div = fitting_grid("drape", divisions, cfg.get("bend_divisions"))[0]
+    mesh_meta = mesh_config(cfg)
     exps = [build_experiment(b, factory, grid_divisions(b.experiment.get("type"), divisions, bend_div),
-                             _frame_step(cfg, bundles), conform_round=True) for b in bundles
-            if b.experiment.get("role", "fit") == "fit"]
+                             _frame_step(cfg, bundles), conform_round=True, jitter_seed=drape_jitter(mesh_meta, b))
+            for b in bundles if b.experiment.get("role", "fit") == "fit"]
     states = W.stability_states(float(cfg.get("stability_strain", 0.1)))
     cache, stages, problems = {}, [], {}
     cur = dict(curves)
@@ -300,8 +313,17 @@ def fit_wang(bundles, cfg, curves=None, progress=True, threads=1):
     params = parameters(cur, values)
     return ({"model": "wang", "parameters": params, "fit_seconds": time.time() - t0, "stages": stages,
              "divisions": divisions,
-             "meta": {"bend_divisions": bend_div, "monotone_bending": bool(cfg.get("monotone_bending", False))}},
+             "meta": {"bend_divisions": bend_div, "monotone_bending": bool(cfg.get("monotone_bending", False)),
+                      **mesh_meta}},
             exps, cache, problems)
+
+
+def mesh_config(cfg):
+    """The fit's drape-mesh choice, as its meta records it (validation rebuilds the same meshes)."""
+    kind = cfg.get("drape_mesh", "jittered")
+    if kind not in ("jittered", "grid"):
+        raise ValueError(f"fit config: drape_mesh must be 'jittered' or 'grid', found {kind!r}")
+    return {"drape_mesh": kind, "mesh_seed": int(cfg.get("seed", 0))}
 
 
 def close_problems(problems):
@@ -455,22 +477,43 @@ def discretization_shift(p, bundles, cfg, divisions, factor=1.5, threads=1):
     the same objective on a grid `factor` times finer, from the fit, extrapolated as the O(h^2) error
     of linear triangles (Richardson: shift / (1 - factor^-2)). A bias common to every test, which
     neither the residual RMS nor the per-test sandwich sees; the posterior adds it as a systematic
-    term (its outer product) to the covariance."""
+    term (its outer product) to the covariance. A jittered drape is refined on another realization."""
+    return _shift(p, bundles, cfg, {k: int(round(factor * d)) for k, d in divisions.items()}, 1, threads) \
+        / (1.0 - factor ** -2)
+
+
+def realization_spread(p, bundles, cfg, divisions, draws=2, threads=1):
+    """Covariance (log entries) of the fit over the jittered drape meshes: one Gauss-Newton step from
+    the fit on each of `draws` other realizations at the same divisions gives d_k = q_k - q, whose
+    mean outer product is twice the covariance of a fit's mesh error (two independent meshes).
+    Measured on white-swim-solid's drapes: fits on three 24-division realizations scatter by 4-11 %
+    in the kappa-60 entries (docs/cloth.md). None when the stage has no jittered mesh."""
+    meta = mesh_config(cfg)
+    by_name = {b.experiment["name"]: b for b in bundles}
+    if not any(drape_jitter(meta, by_name[e.name]) is not None for e in p.experiments):
+        return None, []
+    d = [_shift(p, bundles, cfg, divisions, 1 + k, threads) for k in range(1, draws + 1)]
+    return sum(np.outer(x, x) for x in d) / (2.0 * len(d)), d
+
+
+def _shift(p, bundles, cfg, divisions, realization, threads):
+    """One Gauss-Newton step from the fit of the stage's objective on other fitting meshes."""
     from ddsim.fit import _frame_step
     by_name = {b.experiment["name"]: b for b in bundles}
     curves, values = dict(p.curves), dict(p.values)
+    meta = mesh_config(cfg)
     factory = lambda mesh, warp: W.build_wang(mesh, warp, curves, values)  # noqa: E731
-    fine = [build_experiment(by_name[e.name], factory, int(round(factor * divisions[e.name])),
-                             _frame_step(cfg, bundles), conform_round=True) for e in p.experiments]
-    pf = WangProblem(fine, curves, values, p.free, {}, prior=p.prior, states=p.states, monotone=p.monotone,
+    other = [build_experiment(by_name[e.name], factory, int(divisions[e.name]), _frame_step(cfg, bundles),
+                              conform_round=True, jitter_seed=drape_jitter(meta, by_name[e.name], realization))
+             for e in p.experiments]
+    pf = WangProblem(other, curves, values, p.free, {}, prior=p.prior, states=p.states, monotone=p.monotone,
                      threads=threads)
     try:
         r, J = pf.evaluate(p.pack(), True)
     finally:
         pf.close()
     A = J.T @ J
-    d = -np.linalg.solve(A + 1e-12 * np.trace(A) / len(A) * np.eye(len(A)), J.T @ r)
-    return d / (1.0 - factor ** -2)
+    return -np.linalg.solve(A + 1e-12 * np.trace(A) / len(A) * np.eye(len(A)), J.T @ r)
 
 
 def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir, threads=1):
@@ -531,6 +574,16 @@ def _posterior_and_write(result, exps, cache, problems, fitb, cfg, out, posterio
                 post["cov"][:nq, :nq] += np.outer(bias, bias)
                 post["discretization_log"] = bias
                 log(f"  {stage}: grid refinement shifts the entries by up to {np.abs(bias).max():.3f} (log, extrapolated)")
+            try:
+                spread, _ = realization_spread(p, fitb, cfg, divs, int(pc.get("mesh_draws", 2)), threads=threads)
+            except SolveError as err:
+                spread = None
+                log(f"  {stage}: mesh realization check skipped: another drape mesh does not simulate ({err})")
+            if spread is not None:
+                post["cov"][:nq, :nq] += spread
+                post["mesh_sd_log"] = np.sqrt(np.diag(spread))
+                log(f"  {stage}: the drape mesh's realization moves the entries by up to "
+                    f"{post['mesh_sd_log'].max():.3f} (log, sd)")
         step = post["step"]
         big = float(np.abs(step[:nq]).max())
         # Centre: the fit (default), a converged minimum of the penalized least squares. The linearized
@@ -555,6 +608,8 @@ def _posterior_and_write(result, exps, cache, problems, fitb, cfg, out, posterio
             ent[lab]["fit"] = float(np.exp(q0[i]))
             if "discretization_log" in post:
                 ent[lab]["discretization_log"] = float(post["discretization_log"][i])
+            if "mesh_sd_log" in post:
+                ent[lab]["mesh_sd_log"] = float(post["mesh_sd_log"][i])
         nd = sum(e["determined"] for e in ent.values())
         infl = np.median([e["inflation"] for e in ent.values()])
         log(f"  {stage}: {nd} of {nq} entries determined to {DETERMINED_SD:.0%} (residual / noise "

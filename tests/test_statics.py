@@ -282,6 +282,32 @@ def test_edge_lines_closer_than_a_quarter_cell_merge_into_one_grid_line():
     assert np.min(np.diff(us)) > 0.004
 
 
+def test_a_jittered_fitting_mesh_keeps_its_lines_straight_and_is_a_triangulation():
+    """ddsim.cloth.mesh.jittered (the wang fit's drape meshes): vertex ids and shape are the grid's,
+    the required lines and the boundary stay straight, every vertex moves by at most a quarter of
+    its neighbouring gaps, the triangles tile the rectangle counter-clockwise, and the seed decides."""
+    from ddsim.cloth.mesh import conforming_lines, jittered
+    us = conforming_lines(0.0, 0.2, 16, [0.03, 0.13, 0.165])
+    vs = np.linspace(0.0, 0.05, 5)
+    g = grid_mesh(0, 0, 0, 0, us=us, vs=vs)
+    m = jittered(g, np.random.default_rng(4), fixed=([0.03, 0.13, 0.165], []))
+    assert m.shape == g.shape and m.uv.shape == g.uv.shape
+    for u in (0.0, 0.03, 0.13, 0.165, 0.2):
+        row = np.isclose(g.uv[:, 0], u)
+        assert row.sum() == len(vs) and np.all(m.uv[row, 0] == g.uv[row, 0]), u
+    for v in (0.0, 0.05):
+        assert np.all(m.uv[np.isclose(g.uv[:, 1], v), 1] == v)
+    moved = np.abs(m.uv - g.uv)
+    gap_u = np.minimum(np.r_[np.diff(us)[0], np.diff(us)], np.r_[np.diff(us), np.diff(us)[-1]])
+    assert np.all(moved[:, 0] <= 0.25 * np.repeat(gap_u, len(vs)) + 1e-15)
+    assert moved[:, 0].max() > 0.1 * gap_u.min() and moved[:, 1].max() > 0.1 * (vs[1] - vs[0])
+    assert np.all(m.areas() > 0) and m.areas().sum() == pytest.approx(0.2 * 0.05, rel=1e-12)
+    assert not np.array_equal(m.triangles, g.triangles)
+    again = jittered(g, np.random.default_rng(4), fixed=([0.03, 0.13, 0.165], []))
+    assert np.array_equal(again.uv, m.uv) and np.array_equal(again.triangles, m.triangles)
+    assert not np.array_equal(jittered(g, np.random.default_rng(5)).uv, m.uv)
+
+
 def _cantilever_tip(n, built_in=True, depth=0.02, B=1e-3):
     """Tip droop (m) of a 0.1 m square held flat along its first `depth` of u, under gravity."""
     from ddsim.cloth.mesh import rigid_triangles

@@ -96,6 +96,9 @@ def test_fit_json_rejects_a_table_of_the_wrong_size(fitted, tmp_path):
 WANG_TRUTH = {"table": "11oz-black-denim", "form": "energy"}     # stable as an energy as shipped
 
 
+NOISY_FILES = {}      # where wang_noisy's bundles and fit are
+
+
 @pytest.fixture(scope="module")
 def wang_noisy(tmp_path_factory):
     """3 biaxial samples (0 / 45 / 90 deg bias) of 6 tests each + 3 drapes, on a 16-division jittered
@@ -112,6 +115,7 @@ def wang_noisy(tmp_path_factory):
         paths.append(str(tmp / name))
     cfg = {"divisions": 8, "max_iter": 25, "budget": 30, "seed": 2, "posterior": {"samples": 1000}}
     doc = run(paths, "wang", cfg, tmp / "wang.json", tmp / "wang.npz", tmp / "plots", threads=2)
+    NOISY_FILES.update(tmp=tmp, paths=paths)
     return doc
 
 
@@ -140,6 +144,37 @@ def test_noisy_wang_protocol_fit_converges_to_the_noise_floor(wang_noisy):
         print(f"{k}: truth {truth[k]:.4g} posterior {v['value']:.4g} 90% [{v['ci90'][0]:.4g}, {v['ci90'][1]:.4g}]"
               f" {'in' if ok else 'OUT'}")
     print(f"{inside} of {len(rows)} determined entries inside their 90 % intervals")
+
+
+def test_drapes_are_fitted_on_jittered_meshes_that_validation_rebuilds(wang_noisy, monkeypatch):
+    """The drapes' fitting meshes are jittered (ddsim.wang_fit.drape_jitter), seeded from the fit's
+    config; the validation stage rebuilds the same meshes from the fit json (the same seeds, so the
+    same mesh: tests/test_statics.py), and its drape errors are the fit's up to which neighbouring
+    equilibrium a cold solve lands on; the bending stage's posterior carries the spread over other
+    mesh realizations."""
+    import json as _json
+    import ddsim.validate as V
+    from ddsim.cloth.experiment import mesh_seed
+    doc = wang_noisy
+    tmp, paths = NOISY_FILES["tmp"], NOISY_FILES["paths"]
+    assert doc["meta"]["drape_mesh"] == "jittered" and doc["meta"]["mesh_seed"] == 2
+    ent = doc["identifiability"]["bend"]["entries"]
+    sd = [v["mesh_sd_log"] for v in ent.values()]
+    assert all(np.isfinite(sd)) and max(sd) > 0
+    assert all("mesh_sd_log" not in v for v in doc["identifiability"]["membrane"]["entries"].values())
+    seeds, build = {}, V.build_experiment
+
+    def spy(b, *args, **kw):
+        seeds[b.experiment["name"]] = kw.get("jitter_seed")
+        return build(b, *args, **kw)
+    monkeypatch.setattr(V, "build_experiment", spy)
+    V.run([str(tmp / "wang.json")], paths, tmp / "validation.json", tmp / "vplots")
+    for name, seed in seeds.items():
+        assert seed == (mesh_seed(2, name) if name.startswith("drape") else None), (name, seed)
+    rows = {r["experiment"]: r for r in _json.loads((tmp / "validation.json").read_text())["rows"]}
+    assert rows["biaxial_0"]["mean_vertex_error_mm"] == pytest.approx(doc["errors"]["biaxial_0"]["mean_vertex_error_mm"], rel=1e-6)
+    for name in ("drape_0", "drape_45", "drape_90"):
+        assert rows[name]["mean_vertex_error_mm"] == pytest.approx(doc["errors"][name]["mean_vertex_error_mm"], rel=0.05), name
 
 
 def test_sandwich_covers_where_the_error_is_correlated_within_a_test():

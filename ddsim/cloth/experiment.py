@@ -2,11 +2,12 @@
 per-frame boundary conditions, and the observations to compare against."""
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from ddsim.cloth.mesh import ClothMesh, conforming_lines, grid_mesh, interpolation_matrix, locate, rigid_triangles
+from ddsim.cloth.mesh import ClothMesh, conforming_lines, grid_mesh, interpolation_matrix, jittered, locate, rigid_triangles
 from ddsim.cloth.statics import ClipBC, FrameBC, PictureFrame, Scene, SupportPlane
 
 
@@ -70,11 +71,19 @@ def fitting_grid(exp_type, divisions: int, drape_divisions: int | None = None, c
     return int(divisions), conform_round or exp_type in WANG_TYPES
 
 
-def fitting_mesh(bundle, divisions: int, conform_round: bool = False) -> ClothMesh:
+def mesh_seed(seed: int, name: str, realization: int = 0) -> int:
+    """The jitter seed of an experiment's fitting mesh: from the fit's seed, the experiment's name and
+    the realization (0 the fit's own mesh; others, the posterior's draws of the mesh)."""
+    return (int(seed) * 1_000_003 + zlib.crc32(name.encode()) + 7919 * int(realization)) % 2 ** 32
+
+
+def fitting_mesh(bundle, divisions: int, conform_round: bool = False, jitter_seed: int | None = None) -> ClothMesh:
     """A grid over the bounding box of the bundle's rest mesh, `divisions` on the longer side, with
     grid lines on the inner edges of the bar clips so that the clamped strip is the measured one, and
     (`conform_round`) through the centres of the round clips, so that a small clip's load acts at its
-    measured place and not at the nearest vertex of a coarse grid (up to half a cell away)."""
+    measured place and not at the nearest vertex of a coarse grid (up to half a cell away). With
+    `jitter_seed` the grid's vertices are jittered off those lines and re-triangulated
+    (ddsim.cloth.mesh.jittered), the required lines kept straight."""
     lo, hi = bundle.rest_uv.min(0), bundle.rest_uv.max(0)
     size = hi - lo
     n = np.maximum(2, np.round(divisions * size / size.max()).astype(int))
@@ -98,7 +107,10 @@ def fitting_mesh(bundle, divisions: int, conform_round: bool = False) -> ClothMe
         req[k].extend(_merged([x for a, x in edges if a == k], 0.25 * size[k] / n[k]))
     even = bundle.experiment.get("type") == "bend"       # hinges are what a bend test fits
     lines = [conforming_lines(lo[k], hi[k], int(n[k]), req[k], even) for k in (0, 1)]
-    return grid_mesh(0, 0, 0, 0, us=lines[0], vs=lines[1])
+    grid = grid_mesh(0, 0, 0, 0, us=lines[0], vs=lines[1])
+    if jitter_seed is None:
+        return grid
+    return jittered(grid, np.random.default_rng(int(jitter_seed)), fixed=req)
 
 
 def _merged(x, tol):
@@ -233,9 +245,10 @@ def static_pose(poses, position_noise):
 
 
 def build_experiment(bundle, model_factory, divisions: int, frame_step: int = 1,
-                     conform_round: bool = False) -> Experiment:
-    """Map a bundle onto a fitting mesh; model_factory(mesh, warp_angle) builds the cloth model."""
-    mesh = fitting_mesh(bundle, divisions, conform_round)
+                     conform_round: bool = False, jitter_seed: int | None = None) -> Experiment:
+    """Map a bundle onto a fitting mesh (`jitter_seed`: jittered, see fitting_mesh);
+    model_factory(mesh, warp_angle) builds the cloth model."""
+    mesh = fitting_mesh(bundle, divisions, conform_round, jitter_seed)
     spacing = float(np.max(np.ptp(mesh.uv, axis=0)) / (max(mesh.shape) - 1))
     bmesh = ClothMesh(bundle.rest_uv, bundle.triangles)
     tri, w = locate(bmesh, mesh.uv)

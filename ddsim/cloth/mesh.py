@@ -124,6 +124,38 @@ def conforming_lines(lo: float, hi: float, n: int, required, even: bool = False)
     return np.concatenate(out)
 
 
+def jittered(grid: ClothMesh, rng: np.random.Generator, fixed=((), ()), amount: float = 0.25) -> ClothMesh:
+    """The tensor grid `grid` with every vertex moved by up to `amount` of its neighbouring gaps per
+    axis (boundary vertices only along their edge, vertices on a `fixed[axis]` line not across it),
+    Delaunay-triangulated: a statistically isotropic mesh. On a grid the discrete-shells hinges of
+    a fold along a grid line all lie on that line, so an edge-angle bending table acts as its one
+    row there, while on an irregular mesh every direction takes part; the two disagree by 10-30 %
+    in a drape's plateau stiffness and refining either does not close it (docs/cloth.md). The
+    vertex order and `shape` are the grid's (a vertex keeps its grid id)."""
+    from scipy.spatial import Delaunay
+    nu, nv = grid.shape
+    uv = grid.uv.reshape(nu, nv, 2)
+    lines = (uv[:, 0, 0], uv[0, :, 1])
+    step = np.zeros((nu, nv, 2))
+    for k, n in ((0, nu), (1, nv)):
+        g = np.diff(lines[k])
+        gap = np.minimum(np.r_[g[0], g], np.r_[g, g[-1]])             # the smaller neighbouring gap
+        free = ~np.isin(np.round(lines[k], 12), np.round(np.asarray(fixed[k], float), 12))
+        free[[0, -1]] = False                                       # the boundary keeps its place across
+        s = np.where(free, gap, 0.0)
+        step[..., k] = s[:, None] if k == 0 else s[None, :]
+    out = (uv + rng.uniform(-amount, amount, uv.shape) * step).reshape(-1, 2)
+    tri = Delaunay(out).simplices.astype(np.int64)
+    a, b, c = out[tri[:, 0]], out[tri[:, 1]], out[tri[:, 2]]
+    area2 = (b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0]
+    tri = np.where((area2 < 0)[:, None], tri[:, [0, 2, 1]], tri)
+    h2 = np.ptp(lines[0]) / (nu - 1) * np.ptp(lines[1]) / (nv - 1)
+    tri = tri[np.abs(area2) > 1e-9 * h2]          # qhull may emit flat slivers on straight lines
+    if np.unique(tri).size != len(out):
+        raise ValueError("jittered mesh: a vertex is in no triangle")
+    return ClothMesh(out, tri, grid.shape)
+
+
 def locate(mesh: ClothMesh, points_uv: np.ndarray, chunk: int = 256):
     """Triangle index and barycentric coordinates of each uv point (nearest triangle if outside)."""
     a, b, c = (mesh.uv[mesh.triangles[:, k]] for k in range(3))
