@@ -248,8 +248,8 @@ def fit_wang(bundles, cfg, curves=None, progress=True, threads=1):
     # their loads by up to half a cell)
     # and the 200 mm drape strips a finer grid (default twice as fine): a drape's curvature varies over
     # the first few cm of overhang, where a cell of the membrane grid would be one hinge. The grids are
-    # those of the Miguel fitter (ddsim.cloth.experiment.fitting_grid), so that both families are
-    # compared on one discretization (Miguel's 100 mm bend sample keeps `divisions`)
+    # those of the Miguel fitter (ddsim.cloth.experiment.fitting_grid; Miguel's 100 mm bend sample
+    # keeps `divisions`), but the drapes' are jittered off it by default (drape_jitter)
     bend_div = fitting_grid("drape", divisions, cfg.get("bend_divisions"))[0]
     mesh_meta = mesh_config(cfg)
     exps = [build_experiment(b, factory, grid_divisions(b.experiment.get("type"), divisions, bend_div),
