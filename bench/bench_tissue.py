@@ -95,7 +95,7 @@ def bench(div, fit=True, solve_kw=None):
             for fr_ in e.frames:
                 t = time.perf_counter()
                 lsol = linear.forward(body, e, fr_, E0, nu0)
-                sol = nl.solve_data_driven(body, e, fr_, model, lsol.active, u0=lsol.u, **(solve_kw or {}))
+                sol = nl.solve_data_driven(body, e, fr_, model, lsol.active, u0=lsol.u, linear=lsol, **(solve_kw or {}))
                 cold.append((time.perf_counter() - t, sol, fr_))
         ms = np.array([c[0] for c in cold]) * 1e3
         ferr = np.array([abs(c[1].force[0] - c[2].force[0]) / c[2].force[0] for c in cold])
@@ -130,7 +130,7 @@ def poke_sequence(body, exps, model, E0, nu0, step=0.25e-3, depth=6e-3, solve_kw
                              fr0.obs, fr0.mask, dep)
             t = time.perf_counter()
             lsol = linear.forward(body, e, fr, E0, nu0)
-            sol = nl.solve_data_driven(body, e, fr, model, lsol.active, u0=lsol.u if u is None else u,
+            sol = nl.solve_data_driven(body, e, fr, model, lsol.active, u0=lsol.u if u is None else u, linear=lsol,
                                        **(solve_kw or {}))
             rows.append(((time.perf_counter() - t) * 1e3, sol.extra["converged"], sol.iterations))
             u = sol.u

@@ -144,9 +144,12 @@ def main():
             print(f"{mr:14g} {key:>10} {len(rr):5d} | {dd[:, 0].mean():7.4f} {rms(dd[:, 1]):7.3f} | {li[:, 0].mean():9.4f} "
                   f"{rms(li[:, 1]):8.3f} | {np.round(dd[:, 1], 2).tolist()}", flush=True)
         ms = np.array(times) * 1e3
+        its = np.array(sim.newton_iterations)
         print(f"{mr:14g} data-driven frames not converged: {unconverged}; one static solve (every frame, each from "
               f"its linear state, incl. that linear solve): median {np.median(ms):.0f} ms, 90th percentile "
-              f"{np.percentile(ms, 90):.0f} ms, max {ms.max():.0f} ms over {len(ms)} frames; {time.time() - t0:.0f} s", flush=True)
+              f"{np.percentile(ms, 90):.0f} ms, max {ms.max():.0f} ms over {len(ms)} frames; Newton iterations median "
+              f"{np.median(its):.0f}, 90th percentile {np.percentile(its, 90):.0f}, max {its.max()}; "
+              f"{time.time() - t0:.0f} s", flush=True)
 
 
 if __name__ == "__main__":

@@ -133,6 +133,45 @@ def test_reduction_is_exact_and_orthonormal():
         assert np.allclose([u[0] @ n, u[0, 2], u[3, 0]], [1e-3, -2e-3, 5e-4])
 
 
+def _reduction_rowwise(V, rows):
+    """The reference: each row in turn, Gram-Schmidt against its vertex's earlier rows."""
+    D, g, count = np.zeros((V, 3, 3)), np.zeros((V, 3)), np.zeros(V, np.int64)
+    for v, d, val in zip(rows.vertices, rows.directions, rows.values):
+        k = count[v]
+        if k >= 3:
+            continue
+        proj = D[v, :k] @ d
+        r = d - D[v, :k].T @ proj
+        if np.linalg.norm(r) < 1e-6:
+            continue
+        D[v, k] = r / np.linalg.norm(r)
+        g[v, k] = (val - proj @ g[v, :k]) / np.linalg.norm(r)
+        count[v] = k + 1
+    return np.einsum("vk,vki->vi", g, D).reshape(-1), count
+
+
+def test_reduction_vectorized_matches_row_by_row():
+    """Many rows per vertex, in any order, some dependent (repeated, or a fourth): the vectorized
+    elimination gives the row-by-row one's prescribed part and the same free space."""
+    rng = np.random.default_rng(11)
+    V, m = 30, 120
+    v = rng.integers(0, 12, m)
+    d = rng.normal(size=(m, 3))
+    d /= np.linalg.norm(d, axis=1)[:, None]
+    d[7], v[7] = d[3], v[3]                               # the same row twice
+    d[9], v[9] = (d[3] + d[4]) / np.linalg.norm(d[3] + d[4]), v[3]
+    rows = bc.Rows(v, d, rng.normal(0, 1e-3, m))
+    red = bc.reduction(V, rows)
+    u_g, count = _reduction_rowwise(V, rows)
+    assert np.allclose(red.u_g, u_g, atol=1e-15)
+    assert np.array_equal(red.constrained, count > 0)
+    assert red.Rf.shape[1] == 3 * V - count.sum()
+    Rf = red.Rf.toarray()
+    assert np.allclose(Rf.T @ Rf, np.eye(Rf.shape[1]))
+    # every row, kept or dropped as dependent, is orthogonal to its vertex's free directions
+    assert np.abs(np.einsum("mi,mif->mf", d, Rf.reshape(V, 3, -1)[v])).max() < 1e-12
+
+
 def test_disc_contact_pillow_like():
     """A rigid disc pressed into a block on a sliding plate: contact reactions push (unilateral),
     the force grows linearly with depth, and the stiffer block needs proportionally more force."""
@@ -231,6 +270,31 @@ def test_data_driven_tangent_matches_finite_differences(box, polynomial):
     p2 = rbf.evaluate(clipped, eps[0] * 40)
     at_bound = (p2 == clipped.lo) | (p2 == clipped.hi)
     assert at_bound.any() and np.all(g2[at_bound] == 0)
+
+
+@pytest.mark.parametrize("polynomial", rbf.POLYNOMIALS)
+def test_rbf_with_selected_samples_exact_and_its_gradient(polynomial):
+    """Elements keeping 0 (the fallback), 1 or several of the samples: exact at the kept ones, the
+    fallback constant where none is kept, and the gradient that of the value (finite differences)."""
+    rng = np.random.default_rng(12)
+    M, n = 6, 30
+    eps = rng.normal(0, 0.02, (M, n, 6))
+    vals = rng.normal(0, 1, (M, n, 2))
+    keep = rng.random((M, n)) < 0.5
+    keep[:, 0] = False
+    keep[:, 1] = [True] + [False] * (M - 1)
+    model = rbf.fit_rbf(eps, vals, merge_radius=0.0, polynomial=polynomial, keep=keep, fallback=[3.0, -1.0])
+    for i in range(M):
+        assert np.allclose(rbf.evaluate(model, eps[i])[keep[i]], vals[i][keep[i]], atol=1e-9)
+    x = eps[0] * 0.7 + 0.003
+    assert np.allclose(rbf.evaluate(model, x)[0], [3.0, -1.0]) and np.allclose(rbf.evaluate(model, x)[1], vals[0, 1])
+    assert np.all(rbf.evaluate_gradient(model, x)[1][:2] == 0)         # one value: a constant
+    model.lo[:], model.hi[:] = -np.inf, np.inf
+    p, g = rbf.evaluate_gradient(model, x)
+    assert np.allclose(p, rbf.evaluate(model, x))
+    d, h = rng.normal(size=(n, 6)), 1e-6
+    fd = (rbf.evaluate(model, x + h * d) - rbf.evaluate(model, x - h * d)) / (2 * h)
+    assert np.allclose(np.einsum("nkj,nj->nk", g, d), fd, rtol=1e-5, atol=1e-6)
 
 
 def test_contact_plate_holds_the_base_and_sliding_pins_it():

@@ -66,6 +66,11 @@ def test_data_driven_reproduces_its_examples(pillow):
         assert out.extra["converged"]
         assert np.abs(out.u - s.u).max() < 1e-3 * np.abs(s.u).max()
         assert np.isclose(out.force[0], s.force[0], rtol=1e-3)
+        # reusing the linear solve's reduction and ordering changes nothing but the cost
+        again = nl.solve_data_driven(body, exp, fr, model, s.active, n_steps=1, max_iter=50, tol=1e-7, u0=s.u,
+                                     linear=s)
+        assert again.iterations == out.iterations
+        assert np.abs(again.u - out.u).max() <= 1e-9 * np.abs(out.u).max()
 
 
 def test_fit_field_inline_or_in_the_npz(tmp_path):

@@ -56,18 +56,30 @@ def reduction(n_vertices, rows: Rows) -> Reduction:
     D = np.zeros((V, 3, 3))
     g = np.zeros((V, 3))
     count = np.zeros(V, np.int64)
-    for v, d, val in zip(rows.vertices, rows.directions, rows.values):   # few hundred rows at most
+    vs = np.asarray(rows.vertices, np.int64)
+    dirs = np.asarray(rows.directions, float).reshape(-1, 3)
+    vals = np.asarray(rows.values, float)
+    # the j-th row of every vertex at once (vertices are independent; a vertex's rows keep their
+    # order): Gram-Schmidt against its rows so far (D's unset rows are 0, so they drop out)
+    order = np.argsort(vs, kind="stable")
+    sv = vs[order]
+    start = np.searchsorted(sv, sv, side="left")
+    rank = np.empty(len(vs), np.int64)
+    rank[order] = np.arange(len(vs)) - start
+    for j in range(int(rank.max(initial=-1)) + 1):
+        i = np.nonzero(rank == j)[0]
+        v, d = vs[i], dirs[i]
+        ok = count[v] < 3
+        v, d, val = v[ok], d[ok], vals[i][ok]
+        proj = np.einsum("vki,vi->vk", D[v], d)
+        r = d - np.einsum("vk,vki->vi", proj, D[v])
+        nr = np.linalg.norm(r, axis=1)
+        dep = nr >= 1e-6                              # dependent on the vertex's earlier rows: dropped
+        v, r, nr, proj, val = v[dep], r[dep], nr[dep], proj[dep], val[dep]
         k = count[v]
-        if k >= 3:
-            continue
-        r = d - D[v, :k].T @ (D[v, :k] @ d)          # Gram-Schmidt against the vertex's rows
-        nr = np.linalg.norm(r)
-        if nr < 1e-6:
-            continue
+        D[v, k] = r / nr[:, None]
         # the prescribed value along the orthonormalized row keeps d . u = val
-        proj = D[v, :k] @ d
-        D[v, k] = r / nr
-        g[v, k] = (val - proj @ g[v, :k]) / nr
+        g[v, k] = (val - np.einsum("vk,vk->v", proj, g[v])) / nr
         count[v] = k + 1
     u_g = np.einsum("vk,vki->vi", g, D).reshape(-1)
     # free directions: the orthogonal complement of each vertex's rows (the identity when none)
@@ -228,7 +240,7 @@ def solve_linear(K, X, base: Rows, discs, candidates, active=None, max_active=12
             if len(add):
                 changed = True
             new.append(np.union1d(keep, add).astype(np.int64))
-        if not changed:
+        if not changed or it == max_active:     # active stays the set that u, red and lu are of
             break
         active = new
     f = K @ u

@@ -52,6 +52,14 @@ def _feature_matrix(mesh):
     return Bf
 
 
+def _stacked_stiffness(mesh):
+    """[K^G_e; K^H_e] (n, 24, 12), so that both products with u_e are one batched matmul (cached)."""
+    KGH = getattr(mesh, "_KGH", None)
+    if KGH is None:
+        KGH = mesh._KGH = np.concatenate([mesh.KG, mesh.KH], axis=1)
+    return KGH
+
+
 class DataDrivenState:
     """The data-driven model at a displacement u: internal forces K(p(eps(u))) u (notes ch. 4: each
     element's linear material looked up at its current strain) and the exact tangent
@@ -66,10 +74,10 @@ class DataDrivenState:
         self.E, self.nu = params(q.T.ravel(), n)
         # f = sum_e K_e u_e element by element: the line search's trial states need f alone, so the
         # global K (and the RBF's strain gradient) wait until a tangent is asked for
-        ue = mesh.element_vectors(self.u)
-        self._KGu, self._KHu = np.einsum("nij,nj->ni", mesh.KG, ue), np.einsum("nij,nj->ni", mesh.KH, ue)
-        c = self.E / ((1 + self.nu) * (1 - 2 * self.nu))
-        self.f = np.bincount(mesh.dofs.ravel(), (c[:, None] * (self._KGu + self.nu[:, None] * self._KHu)).ravel(),
+        KGHu = (_stacked_stiffness(mesh) @ mesh.element_vectors(self.u)[:, :, None])[:, :, 0]
+        self._KGu, self._KHu = KGHu[:, :12], KGHu[:, 12:]
+        self._c = self.E / ((1 + self.nu) * (1 - 2 * self.nu))
+        self.f = np.bincount(mesh.dofs.ravel(), (self._c[:, None] * (self._KGu + self.nu[:, None] * self._KHu)).ravel(),
                              minlength=3 * mesh.n_vertices)
         self._parts = None
         self._K = None
@@ -87,7 +95,8 @@ class DataDrivenState:
             _, dq = rbf.evaluate_gradient(self.model, self.eps, self._dist)  # (n, 2, 6)
             Bf = _feature_matrix(self.mesh)
             vE, vN = parameter_vectors_of(self._KGu, self._KHu, self.E, self.nu)
-            self._parts = (vE, vN, np.einsum("nj,njk->nk", dq[:, 0], Bf), np.einsum("nj,njk->nk", dq[:, 1], Bf))
+            g = dq @ Bf                                                         # (n, 2, 12)
+            self._parts = (vE, vN, g[:, 0], g[:, 1])
         return self._parts
 
     def tangent_apply(self, w):
@@ -107,17 +116,23 @@ class DataDrivenState:
 
 def _tangent_solve(T, r, red):
     """(R_f^T T R_f)^-1 r by SuperLU with diagonal pivots (partial pivoting if that gives no finite
-    answer). The fill-reducing ordering depends on the reduced pattern only, so the first
-    factorization's is kept on the reduction as a column permutation of R_f: the reduced matrix
-    then comes out ordered (no ordering, no permuting per iteration)."""
+    answer). The fill-reducing ordering depends on the reduced pattern only, so the linear solve's
+    (`red.lu0`, the same pattern) or else the first factorization's is kept on the reduction as a
+    column permutation of R_f: the reduced matrix then comes out ordered (no ordering, no
+    permuting per iteration)."""
     if getattr(red, "order", None) is None:
-        A = (red.RfT @ T @ red.Rf).tocsc()
-        lu = factorize(A)
-        red.order = np.argsort(lu.perm_c)
+        lu0 = getattr(red, "lu0", None)
+        if lu0 is None:
+            A = (red.RfT @ T @ red.Rf).tocsc()
+            lu = factorize(A)
+            red.order = np.argsort(lu.perm_c)
+            red.RfP = red.Rf[:, red.order].tocsr()
+            red.RfPT = red.RfP.T.tocsr()
+            x = lu.solve(r)
+            return x if np.all(np.isfinite(x)) else spla.splu(A).solve(r)
+        red.order = np.argsort(lu0.perm_c)
         red.RfP = red.Rf[:, red.order].tocsr()
         red.RfPT = red.RfP.T.tocsr()
-        x = lu.solve(r)
-        return x if np.all(np.isfinite(x)) else spla.splu(A).solve(r)
     A = (red.RfPT @ T @ red.RfP).tocsc()
     lu = spla.splu(A, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
     z = lu.solve(r[red.order])
@@ -224,7 +239,7 @@ CONTINUATION_LEVELS = tuple(np.linspace(0.0, 1.0, 11))
 
 def solve_data_driven(body, exp, fr, model: rbf.RBFModel, active, n_steps=1, max_iter=25, tol=1e-3,
                       u0=None, max_halvings=6, min_increment=1 / 64, budget=200,
-                      continuation=CONTINUATION_LEVELS, level_budget=60):
+                      continuation=CONTINUATION_LEVELS, level_budget=60, linear=None):
     """Equilibrium K(p(eps(u))) u = F of the data-driven model (notes ch. 4) under the disc's
     prescribed displacement, by Newton on the reduced coordinates with the exact tangent (the RBF's
     strain derivatives) and a backtracking line search on the residual norm. Incremental loading:
@@ -238,11 +253,16 @@ def solve_data_driven(body, exp, fr, model: rbf.RBFModel, active, n_steps=1, max
     (t = 1), each level from the last (`_continuation`; () turns it off). Converged when the full
     Newton step of the model itself is below `tol` times the largest displacement; otherwise the
     first full-load Newton's last iterate (of the attempt from `u0`, else of the last increment
-    tried) is returned with `converged` False."""
+    tried) is returned with `converged` False. `linear`: the bc.LinearSolution of the same active
+    set (as `u0` usually is): the full load's Newton reuses its reduction and fill-reducing ordering."""
     mesh = body.mesh
     V = mesh.n_vertices
     stats = {"iterations": 0, "halvings": 0, "last_step_rel": 0.0, "cutbacks": 0, "continuation": False}
     reds = {}
+    if linear is not None:
+        red = linear.reduction
+        red.RfT, red.lu0 = red.Rf.T.tocsr(), linear.lu
+        reds[1.0] = red
 
     def red_at(lam):
         if lam not in reds:

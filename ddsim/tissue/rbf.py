@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 
 @dataclass
@@ -130,18 +131,35 @@ def blend(a: RBFModel, b: RBFModel, t):
     return RBFModel(a.centres, (1 - t) * a.weights + t * b.weights, a.valid, a.lo, a.hi, const, a.values)
 
 
+def _flat(model: RBFModel):
+    """The valid samples of all elements in one list (element index, centre (6,), weights (k,)) and
+    the (n x samples) 0/1 matrix that sums per element: with the sample selection most elements
+    keep one or two of the padded M, so the padded arrays would be mostly zeros (cached)."""
+    fl = getattr(model, "_flat_cache", None)
+    if fl is None:
+        e, m = np.nonzero(model.valid)
+        S = sp.csr_matrix((np.ones(len(e)), (e, np.arange(len(e)))), shape=(len(model.valid), len(e)))
+        fl = model._flat_cache = (e, model.centres[e, m], model.weights[e, m], S)
+    return fl
+
+
 def distances(model: RBFModel, eps):
-    """(eps - eps_i (n, M, 6), ||eps - eps_i|| (n, M)): what `evaluate` and `evaluate_gradient` share."""
-    d = np.asarray(eps)[:, None, :] - model.centres
-    return d, np.linalg.norm(d, axis=-1)
+    """(eps - eps_i, ||eps - eps_i||) over the valid samples (`_flat`'s order): what `evaluate` and
+    `evaluate_gradient` share."""
+    e, C, _, _ = _flat(model)
+    d = np.asarray(eps, float)[e] - C
+    return d, np.sqrt(np.einsum("mk,mk->m", d, d))
+
+
+def _values(model, r):
+    _, _, W, S = _flat(model)
+    p = S @ (r[:, None] * W)
+    return p if model.const is None else p + model.const
 
 
 def evaluate(model: RBFModel, eps, dist=None):
     """p(eps) = sum_i w_i phi(||eps - eps_i||) + c per element (notes ch. 4), clipped to the samples' range; eps (n, 6)."""
-    r = np.where(model.valid, (dist or distances(model, eps))[1], 0.0)     # (n, M)
-    p = np.einsum("nm,nmk->nk", r, model.weights)
-    if model.const is not None:
-        p = p + model.const
+    p = _values(model, (dist or distances(model, eps))[1])
     return np.clip(p, model.lo, model.hi)
 
 
@@ -149,13 +167,11 @@ def evaluate_gradient(model: RBFModel, eps, dist=None):
     """p(eps) (n, k) and dp/deps (n, k, 6): sum_i w_i (eps - eps_i) / ||eps - eps_i|| (zero where
     the value is clipped, and the kink at a centre contributes nothing: a subgradient); `dist`
     the state's `distances` when already known."""
-    d, r = dist or distances(model, eps)                                 # (n, M, 6), (n, M)
-    live = model.valid & (r > 1e-14)
-    r = np.where(model.valid, r, 0.0)
-    p = np.einsum("nm,nmk->nk", r, model.weights)
-    if model.const is not None:
-        p = p + model.const
-    unit = np.where(live[..., None], d / np.where(live, r, 1.0)[..., None], 0.0)
-    g = np.einsum("nmj,nmk->nkj", unit, model.weights)
+    d, r = dist or distances(model, eps)
+    _, _, W, S = _flat(model)
+    p = _values(model, r)
+    live = r > 1e-14
+    inv = np.where(live, 1.0 / np.where(live, r, 1.0), 0.0)
+    g = (S @ ((W * inv[:, None])[:, :, None] * d[:, None, :]).reshape(len(r), -1)).reshape(len(p), W.shape[1], 6)
     inside = (p > model.lo) & (p < model.hi)
     return np.clip(p, model.lo, model.hi), g * inside[..., None]

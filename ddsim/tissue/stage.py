@@ -149,6 +149,7 @@ class Simulator:
         self.fit, self.body, self.s = fit, body, s
         self.name = fit["model"]
         self.unconverged = []
+        self.newton_iterations = []         # per data-driven frame solved
         p = fit["parameters"]
         n = body.mesh.n_elements
         if self.name == "linear":
@@ -186,7 +187,8 @@ class Simulator:
             return sol.u, sol.force
         steps = int(self.s["dd_load_steps"])
         sol = nl.solve_data_driven(self.body, e, fr, self.model, act, steps, tol=float(self.s["dd_tol"]),
-                                   u0=lsol.u if steps == 1 else None)
+                                   u0=lsol.u if steps == 1 else None, linear=lsol)
+        self.newton_iterations.append(sol.iterations)
         if not sol.extra["converged"]:
             self.unconverged.append(f"{e.name}:{fr.index}")
             log(f"data_driven on {e.name} frame {fr.index}: fixed point not converged "
