@@ -121,18 +121,16 @@ def _tangent_solve(T, r, red):
     column permutation of R_f: the reduced matrix then comes out ordered (no ordering, no
     permuting per iteration)."""
     if getattr(red, "order", None) is None:
-        lu0 = getattr(red, "lu0", None)
-        if lu0 is None:
+        lu = getattr(red, "lu0", None)
+        if lu is None:
             A = (red.RfT @ T @ red.Rf).tocsc()
             lu = factorize(A)
-            red.order = np.argsort(lu.perm_c)
-            red.RfP = red.Rf[:, red.order].tocsr()
-            red.RfPT = red.RfP.T.tocsr()
-            x = lu.solve(r)
-            return x if np.all(np.isfinite(x)) else spla.splu(A).solve(r)
-        red.order = np.argsort(lu0.perm_c)
+        red.order = np.argsort(lu.perm_c)
         red.RfP = red.Rf[:, red.order].tocsr()
         red.RfPT = red.RfP.T.tocsr()
+        if getattr(red, "lu0", None) is None:       # this tangent's own factorization
+            x = lu.solve(r)
+            return x if np.all(np.isfinite(x)) else spla.splu(A).solve(r)
     A = (red.RfPT @ T @ red.RfP).tocsc()
     lu = spla.splu(A, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
     z = lu.solve(r[red.order])
