@@ -179,3 +179,33 @@ def test_an_example_informs_the_elements_under_its_disc(box_pokes):
         # the best-resolved elements sit at the disc's rim (the strain gradient), the box's cells are 12 mm
         assert d[np.argmax(h)] < fr.discs[0].radius + 0.012
         assert np.corrcoef(h, d)[0, 1] < -0.2
+
+
+def test_chord_check_saves_the_confirming_factorization(pillow, monkeypatch):
+    """Newton's last step may be a chord step (the last factorization, one back-substitution) when
+    that step is already below tol: the same equilibrium to within tol, fewer factorizations."""
+    body, exp = pillow
+    n = body.mesh.n_elements
+    # examples of a strain-stiffening secant law, E = E0 (1 + 30 |eps|) at each frame's linear strain:
+    # Newton from the homogeneous linear state takes steps
+    qs = [linear.q_of(2e4 * (1 + 30 * np.linalg.norm(body.mesh.strain(linear.forward(body, exp, fr, 2e4, 0.35).u),
+                                                     axis=1)), 0.35, n) for fr in exp.frames]
+    sols = [linear.forward(body, exp, fr, *linear.params(q, n)) for fr, q in zip(exp.frames, qs)]
+    model = models.build_rbf(np.array([body.mesh.strain(s.u) for s in sols]), qs, n, merge_radius=0.0)
+    runs = {}
+    for chord in (True, False):
+        if not chord:
+            monkeypatch.setattr(nl, "_chord_step", lambda *a, **k: None)
+        runs[chord] = []
+        for fr in exp.frames:
+            lsol = linear.forward(body, exp, fr, 2e4, 0.35)
+            out = nl.solve_data_driven(body, exp, fr, model, lsol.active, u0=lsol.u, linear=lsol, continuation=())
+            assert out.extra["converged"]
+            runs[chord].append(out)
+    for a, b in zip(runs[True], runs[False]):
+        assert a.extra["chord_steps"] == 1 and b.extra["chord_steps"] == 0
+        assert a.iterations == b.iterations - 1
+        assert np.abs(a.u - b.u).max() <= 2e-3 * np.abs(b.u).max()
+        assert np.isclose(a.force[0], b.force[0], rtol=2e-3)
+    print("factorizations with / without the chord check:", [a.iterations for a in runs[True]],
+          [b.iterations for b in runs[False]])

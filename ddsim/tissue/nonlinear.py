@@ -116,10 +116,11 @@ class DataDrivenState:
 
 def _tangent_solve(T, r, red):
     """(R_f^T T R_f)^-1 r by SuperLU with diagonal pivots (partial pivoting if that gives no finite
-    answer). The fill-reducing ordering depends on the reduced pattern only, so the linear solve's
-    (`red.lu0`, the same pattern) or else the first factorization's is kept on the reduction as a
-    column permutation of R_f: the reduced matrix then comes out ordered (no ordering, no
-    permuting per iteration)."""
+    answer), and the factorization's solve for other right-hand sides (the chord check of
+    `_newton_increment`). The fill-reducing ordering depends on the reduced pattern only, so the
+    linear solve's (`red.lu0`, the same pattern) or else the first factorization's is kept on the
+    reduction as a column permutation of R_f: the reduced matrix then comes out ordered (no
+    ordering, no permuting per iteration)."""
     if getattr(red, "order", None) is None:
         lu = getattr(red, "lu0", None)
         if lu is None:
@@ -130,15 +131,44 @@ def _tangent_solve(T, r, red):
         red.RfPT = red.RfP.T.tocsr()
         if getattr(red, "lu0", None) is None:       # this tangent's own factorization
             x = lu.solve(r)
-            return x if np.all(np.isfinite(x)) else spla.splu(A).solve(r)
+            if not np.all(np.isfinite(x)):
+                lu = spla.splu(A)
+                x = lu.solve(r)
+            return x, lu.solve
     A = (red.RfPT @ T @ red.RfP).tocsc()
     lu = spla.splu(A, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
     z = lu.solve(r[red.order])
     if not np.all(np.isfinite(z)):
-        z = spla.splu(A).solve(r[red.order])
+        lu = spla.splu(A)
+        z = lu.solve(r[red.order])
+    order = red.order
+
+    def solve(b):
+        x = np.empty_like(b)
+        x[order] = lu.solve(b[order])
+        return x
     x = np.empty_like(r)
-    x[red.order] = z
-    return x
+    x[order] = z
+    return x, solve
+
+
+CHORD_RANGE = 30.0
+
+
+def _chord_step(mesh, model, red, u, y, r, solve, tol):
+    """Near the solution the last tangent's factorization gives the next Newton step to first order
+    (a chord step: one back-substitution). When that step is already below `tol` and lowers the
+    residual it is taken as the last one, which saves the tangent and factorization that would
+    only confirm convergence. Returns (u, state, step_rel) after the step, or None."""
+    dc = -solve(r)
+    step_rel = float(np.abs(red.Rf @ dc).max()) / max(float(np.abs(u).max()), 1e-12)
+    if step_rel > tol:
+        return None
+    uc = red.u_g + red.Rf @ (y + dc)
+    sc = DataDrivenState(mesh, model, uc)
+    if np.linalg.norm(red.RfT @ sc.f) > (1 - 1e-4) * np.linalg.norm(r):
+        return None
+    return uc, sc, step_rel
 
 
 def _newton_increment(mesh, model, red, u, tol, max_iter, max_halvings, stats):
@@ -149,10 +179,19 @@ def _newton_increment(mesh, model, red, u, tol, max_iter, max_halvings, stats):
     u = red.u_g + Rf @ y
     st = DataDrivenState(mesh, model, u)
     r = RfT @ st.f
+    solve, step_rel = None, np.inf
     for _ in range(max_iter):
+        # a chord step below tol needs the last step to have been near it (convergence is linear)
+        chord = None if solve is None or step_rel > CHORD_RANGE * tol else _chord_step(mesh, model, red, u, y, r,
+                                                                                       solve, tol)
+        if chord is not None:
+            stats["chord_steps"] += 1
+            stats["last_step_rel"] = chord[2]
+            return chord[0], chord[1], True
         stats["iterations"] += 1
         try:        # not symmetric, but its pivots are those of a stiffness
-            dy = -_tangent_solve(st.tangent_matrix(), r, red)
+            dy, solve = _tangent_solve(st.tangent_matrix(), r, red)
+            dy = -dy
         except RuntimeError:
             return u, st, False
         step_rel = float(np.abs(Rf @ dy).max()) / max(float(np.abs(u).max()), 1e-12)
@@ -255,7 +294,8 @@ def solve_data_driven(body, exp, fr, model: rbf.RBFModel, active, n_steps=1, max
     set (as `u0` usually is): the full load's Newton reuses its reduction and fill-reducing ordering."""
     mesh = body.mesh
     V = mesh.n_vertices
-    stats = {"iterations": 0, "halvings": 0, "last_step_rel": 0.0, "cutbacks": 0, "continuation": False}
+    stats = {"iterations": 0, "halvings": 0, "last_step_rel": 0.0, "cutbacks": 0, "continuation": False,
+             "chord_steps": 0}
     reds = {}
     if linear is not None:
         red = linear.reduction

@@ -150,6 +150,7 @@ class Simulator:
         self.name = fit["model"]
         self.unconverged = []
         self.newton_iterations = []         # per data-driven frame solved
+        self._K = None
         p = fit["parameters"]
         n = body.mesh.n_elements
         if self.name == "linear":
@@ -178,7 +179,9 @@ class Simulator:
             raise ValueError(f"fit: unknown solid model {self.name!r}")
 
     def frame(self, e, fr, u0=None):
-        lsol = lin.forward(self.body, e, fr, self.E, self.nu)
+        if self._K is None:         # the linear start's stiffness is the same for every frame
+            self._K = self.body.mesh.stiffness(self.E, self.nu)
+        lsol = lin.forward(self.body, e, fr, self.E, self.nu, K=self._K)
         act = lsol.active
         if self.name == "linear":
             return lsol.u, lsol.force
