@@ -85,7 +85,10 @@ def main():
             rows.append({"hidden": cause, "magnitude": eff[0]["magnitude"] if eff else None,
                          "found": first["cause"] if first else "none", "gain": first["gain"] if first else None,
                          "z": first["evidence"]["z"] if first else None, "location_error_m": err,
-                         "candidates": [(c["cause"], round(c["heldout"]["gain"], 3), round(c["heldout"]["z"], 2))
+                         "z_paired": first["evidence"].get("z_paired") if first else None,
+                         "candidates": [(c["cause"], round(c["heldout"]["gain"], 3), round(c["heldout"]["z"], 2),
+                                         c["heldout"]["z_statistic"], round(c["heldout"]["z_paired"], 2),
+                                         round(c["heldout"]["z_noise"], 2))
                                         for c in doc["rounds"][0]["candidates"] if c.get("tested")],
                          "cpu_s": time.process_time() - t})
             print(json.dumps(rows[-1]), flush=True)

@@ -6,7 +6,7 @@ Snakemake (rig -> tetrahedralize -> diagnose, two cores). The diagnosis sees the
 tet mesh only; the truth is read here, for the location check.
 
 Small: a 3,000-element world, a ~1,500-element fit mesh, nine pokes (a 3 x 3 grid, 20 mm disc) of three depths.
-bench/bench_diagnose_solid.py runs more seeds, and the heterogeneity this suite leaves out (WEAK)."""
+bench/bench_diagnose_solid.py runs more seeds and prints the rates."""
 import json
 import os
 
@@ -25,15 +25,10 @@ POKES = {f"poke_0{3 * j + i + 1}": {"probe_diameter_m": 0.02, "site_m": [0.03 * 
                                     "depths_m": [0.002, 0.004, 0.006], "role": "fit"} for j in range(3) for i in range(3)}
 TET = {"elements": 2500, "epsilon_rel": 5.0e-3, "tolerance_rel": 0.5}
 LOCATION_TOL_M = 0.02           # the found ball's centre from the inclusion's (the scan's grid is 10 mm)
-# cause -> reason, for a cause known to fall short (issue 5 stays open); see docs/diagnose.md,
-# "Solid specimens", Known limits
-WEAK = {
-    "heterogeneity": "one or two pokes over the inclusion carry the held-out gain: on the 3 x 3 grid gains 23-47% "
-                     "with the ball 5-19 mm from the centre, but the paired z over frames is 2.0-2.55 (named on 2 of "
-                     "6 datasets)",
-}
-# a weak cause's specimen (an xfail that cannot fail the suite, ~4 CPU-minutes) runs with
-# DDSIM_TEST_ALL=1 only; bench/bench_diagnose_solid.py measures its rate (docs/diagnose.md)
+# cause -> reason, for a cause known to fall short (an xfail, run with DDSIM_TEST_ALL=1 only); none
+# since the heterogeneity's held-out gain is weighed against the noise (ddsim.diagnose.solid.noise_z:
+# the paired z over frames capped it at 2.0-2.55 on this design; docs/diagnose.md, "Solid specimens")
+WEAK = {}
 CAUSES = [c for c in ("heterogeneity", "strain_stiffening") if c not in WEAK or os.environ.get("DDSIM_TEST_ALL") == "1"]
 
 
@@ -177,3 +172,40 @@ def test_hidden_stiffening_ranks_first(run):
     best = max(tested, key=lambda c: c["heldout"]["gain"])
     assert best["cause"] == "strain_stiffening" and best["heldout"]["gain"] > 0.1, \
         [(c["cause"], c["heldout"]["gain"]) for c in tested]
+
+
+def test_noise_z_is_calibrated_and_not_bounded_by_few_frames():
+    """ddsim.diagnose.solid.noise_z on synthetic held-out residuals (27 frames of 130 whitened rows):
+    a change that explains nothing stays under the bar at its normal rate, whatever the residual
+    scale; a gain carried by 3 frames, which the paired z over frames caps at 1.8, is found."""
+    from ddsim.diagnose import compare
+    from ddsim.diagnose.solid import noise_z
+    rng = np.random.default_rng(5)
+    nf, m = 27, 130
+
+    def cv(res):
+        return {"frames": [(f"poke_{f // 3}", f % 3, float(r @ r), float(m)) for f, r in enumerate(res)],
+                "dist": {}, "force": {}, "residuals": res}
+    zs = []
+    for _ in range(400):
+        scale = rng.uniform(1.0, 1.3)                       # the whitening off by up to 30%
+        rb = [scale * rng.standard_normal(m) for _ in range(nf)]
+        delta = [0.01 * rng.standard_normal(m) for _ in range(nf)]     # a change unrelated to the data
+        zs.append(noise_z(cv(rb), cv([b - d for b, d in zip(rb, delta)])))
+    zs = np.array(zs)
+    assert np.mean(zs > 2.5) < 0.02 and abs(np.std(zs) - 1) < 0.15 and np.mean(zs) < 0
+    # three frames carry a systematic error of 3 noise sd per row over 20 rows, which the
+    # extension removes; elsewhere it moves the prediction a little
+    rb, ra = [], []
+    for f in range(nf):
+        e = rng.standard_normal(m)
+        sig = np.zeros(m)
+        if f < 3:
+            sig[:20] = 3.0
+        rb.append(e + sig)
+        ra.append(e + 0.05 * rng.standard_normal(m))
+    z = noise_z(cv(rb), cv(ra))
+    zp = compare(cv(rb), cv(ra), {"bootstrap": 0}, rng)["z"]
+    print(f"noise z {z:.1f}, paired z {zp:.2f}; unrelated changes: z mean {zs.mean():.2f}, sd {zs.std():.2f}, "
+          f"> 2.5 in {np.mean(zs > 2.5):.1%}")
+    assert zp < 2.5 < z

@@ -43,6 +43,8 @@ DESCRIPTIONS = {
 # 21-30% and the bar was 0.3 (docs/diagnose.md, "Poke design and thresholds")
 BASELINES = ("linear", "neo_hookean")
 MIN_GAIN = 0.15
+LOCALIZED = {"heterogeneity"}       # causes whose held-out gain is weighed by noise_z
+Z_NAMES = {"paired": "paired over frames", "noise": "against the noise"}
 FEW_POKES = 9                       # fewer fitting pokes than a 3 x 3 grid: leave-one-poke-out is weak
 DEFAULTS = {"alpha": 1e-3, "min_gain": None, "z": 2.5, "max_findings": 2, "bootstrap": 400, "seed": 0,
             "solid": {"baseline": "linear", "scan_radius_m": [0.015, 0.025], "scan_spacing_m": 0.01, "max_iter": 12,
@@ -665,10 +667,11 @@ def heldout(data, spec, opts, choose=None):
     the other pokes and simulated on the held-out one. `choose(train_names) -> spec` picks the
     extension's start for a fold (the heterogeneity ball from the training pokes' scores).
     Returns the per-frame records compare() takes: whitened SSE and its noise expectation (the
-    number of rows), marker distances (m), force errors (N)."""
+    number of rows), marker distances (m), force errors (N); beside them each frame's whitened
+    residual (for noise_z)."""
     t0 = time.process_time()
     names = [e.name for e in data.exps]
-    frames, dist, force = [], {}, {}
+    frames, residuals, dist, force = [], [], {}, {}
     for k in names:
         train = [n for n in names if n != k]
         s0 = choose(train) if choose is not None else spec
@@ -679,11 +682,27 @@ def heldout(data, spec, opts, choose=None):
             sl = next(s for n, i, s in ev.rows if n == k and i == fr.index)
             r = ev.r[sl]
             frames.append((k, int(fr.index), float(r @ r), float(len(r))))
+            residuals.append(r)
             sol = ev.sols[(k, fr.index)]
             dist.setdefault(k, []).append(stage.frame_errors(e, fr, sol.u))
             force.setdefault(k, []).extend(np.abs(sol.force - fr.force).tolist())
-    return {"frames": frames, "dist": {n: np.concatenate(v) for n, v in dist.items()},
+    return {"frames": frames, "residuals": residuals, "dist": {n: np.concatenate(v) for n, v in dist.items()},
             "force": {n: np.asarray(v) for n, v in force.items()}, "seconds": time.process_time() - t0}
+
+
+def noise_z(before, after):
+    """The held-out improvement against what the noise alone gives it. A held-out frame's
+    predictions do not depend on its noise, so with delta_f = r_before - r_after (whitened),
+    d_f = |r_before|^2 - |r_after|^2 = 2 delta_f . r_before - |delta_f|^2 has, when the change
+    explains nothing, mean -|delta_f|^2 and sd 2 sigma |delta_f|: z = sum d_f / (2 sigma
+    sqrt(sum |delta_f|^2)), sigma^2 the before model's held-out SSE per row (at least 1: its model
+    error counts as noise). Unlike the paired z over frames it is not bounded when a few frames
+    carry the whole gain, which is what a localized cause gives."""
+    rb, ra = before["residuals"], after["residuals"]
+    d = sum(float(b @ b - a @ a) for b, a in zip(rb, ra))
+    dd = sum(float((b - a) @ (b - a)) for b, a in zip(rb, ra))
+    s2 = max(1.0, sum(float(b @ b) for b in rb) / max(sum(len(b) for b in rb), 1))
+    return float(d / (2.0 * np.sqrt(s2 * dd))) if dd > 0 else 0.0
 
 
 def ball_chooser(data, spec, cols_ev, balls, cause="heterogeneity"):
@@ -725,6 +744,11 @@ def test_candidate(data, spec, cost_cur, cur_cv, row, opts, cols_ev, balls, rng,
     fit_seconds = time.process_time() - t0
     cv = heldout(data, fitted if choose is None else spec, opts, choose)
     cmp = compare(cur_cv, cv, opts, rng)
+    # a localized cause's gain sits in the few pokes over it, where the paired z over frames is
+    # bounded (sqrt(k (n - 1) / (n - k)) for k of n frames): it is weighed against the noise instead
+    cmp["z_paired"], cmp["z_noise"] = cmp["z"], noise_z(cur_cv, cv)
+    cmp["z_statistic"] = "noise" if cause in LOCALIZED else "paired"
+    cmp["z"] = cmp["z_noise"] if cause in LOCALIZED else cmp["z_paired"]
     ev_bic = {"bic_before": bic(cost_cur, n_obs, len(spec.theta)), "bic_after": bic(cost, n_obs, len(fitted.theta))}
     ok = _kept(cmp, ev_bic, opts)
     row.update({"tested": True, "heldout": cmp, **ev_bic, "significant": bool(ok), "threshold_p": float(opts["alpha"]),
@@ -819,7 +843,8 @@ def _finding_json(f):
     row, cmp, s = f["row"], f["row"]["heldout"], f["spec"]
     out = {"cause": f["cause"],
            "evidence": {"statistic": row["statistic"], "dof": row["dof"], "p_value": row["p_value"],
-                        "threshold_p": row["threshold_p"], "z": cmp["z"], "bic_before": row["bic_before"],
+                        "threshold_p": row["threshold_p"], "z": cmp["z"], "z_statistic": cmp["z_statistic"],
+                        "z_paired": cmp["z_paired"], "z_noise": cmp["z_noise"], "bic_before": row["bic_before"],
                         "bic_after": row["bic_after"], "heldout_whitened_sse_before": cmp["before_whitened_sse"],
                         "heldout_whitened_sse_after": cmp["after_whitened_sse"], "n_tests": row["n_tests"]},
            "extended_model": {"adds": DESCRIPTIONS[f["cause"]], "parameters": s.to_json()},
@@ -912,7 +937,8 @@ def markdown(doc, plot_paths):
     for f in doc["findings"]:
         L += [f"## {f['cause']}", "", f"Extension: {f['extended_model']['adds']}.", "",
               f"- gain {f['gain']:.1%} of the model error (90% interval {f['gain_ci90'][0]:.1%} to {f['gain_ci90'][1]:.1%}), "
-              f"paired z {f['evidence']['z']:.1f}, BIC {f['evidence']['bic_before']:.1f} -> {f['evidence']['bic_after']:.1f}",
+              f"z {f['evidence']['z']:.1f} ({Z_NAMES[f['evidence']['z_statistic']]}), "
+              f"BIC {f['evidence']['bic_before']:.1f} -> {f['evidence']['bic_after']:.1f}",
               f"- held-out {f['heldout_error_before']['mm']:.3f} -> {f['heldout_error_after']['mm']:.3f} mm, "
               f"{f['heldout_error_before']['N'] or 0:.3f} -> {f['heldout_error_after']['N'] or 0:.3f} N",
               f"- score statistic {f['evidence']['statistic']:.1f} (p = {f['evidence']['p_value']:.2g}, "
@@ -923,12 +949,14 @@ def markdown(doc, plot_paths):
             L.append(f"- location: centre {[round(c * 1e3, 1) for c in loc['center_m']]} mm, radius "
                      f"{loc['radius_m'] * 1e3:.0f} mm, stiffness x {loc['stiffness_factor']:.2f}")
         L.append("")
-    L += ["## Screening", "", "| round | cause | statistic | p | held-out gain | z | kept |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    L += ["## Screening", "", "| round | cause | statistic | p | held-out gain | z (paired, noise) | kept |",
+          "| --- | --- | --- | --- | --- | --- | --- |"]
     for r in doc["rounds"]:
         for c in r["candidates"]:
             h = c.get("heldout") or {}
             L.append(f"| {r['round']} | {c['cause']} | {c['statistic']:.1f} | {c['p_value']:.2g} | "
-                     f"{h['gain']:.1%} | {h['z']:.1f} | {c.get('significant', False)} |" if h else
+                     f"{h['gain']:.1%} | {h['z']:.1f} ({h['z_paired']:.1f}, {h['z_noise']:.1f}) | "
+                     f"{c.get('significant', False)} |" if h else
                      f"| {r['round']} | {c['cause']} | {c['statistic']:.1f} | {c['p_value']:.2g} | - | - | not fitted |")
     L += ["", *[f"![{os.path.basename(p)}](plots/{os.path.basename(p)})" for p in plot_paths], ""]
     return "\n".join(L)
