@@ -4,7 +4,7 @@ as tests/test_diagnose_solid.py (a 3 x 3 grid), captured, tetrahedralized and di
 
     .venv/bin/python bench/bench_diagnose_solid.py --seeds 3 --out /tmp/bench_solid [--baseline neo_hookean]
         [--world-elements 10000 --fit-elements 5000 --min-gain 0.3] [--grid 4 --spacing 0.02 --depths 0.002 0.004]
-        [--causes null heterogeneity strain_stiffening]
+        [--causes null heterogeneity strain_stiffening] [--skip 3 (with --seeds 6: seeds 3-5 only)]
 (the test's world has 3,000 elements, its fit mesh asks for 2,500 (~1,500); a 10,000-element world
 costs ~160 s CPU to capture against ~17 s; bench/measure_solid_null_mesh.py measures the null's
 excess against both.) Prints per dataset the finding, gain, z, location error and CPU seconds, then the rates."""
@@ -61,6 +61,7 @@ def main():
     p.add_argument("--spacing", type=float, default=0.03, help="the grid's spacing, m")
     p.add_argument("--depths", type=float, nargs="+", default=[0.002, 0.004, 0.006], help="the grid pokes' depths, m")
     p.add_argument("--causes", nargs="+", default=["null", "heterogeneity", "strain_stiffening"])
+    p.add_argument("--skip", type=int, default=0, help="draw but do not run the first SKIP seeds (to extend a run)")
     a = p.parse_args()
     pokes = poke_grid(a.grid, a.spacing, a.depths) if a.grid else None
     from ddsim.diagnose.solid import run
@@ -71,6 +72,8 @@ def main():
         for cause in [None if c == "null" else c for c in a.causes]:
             eff = [draw_effect(cause, int(rng.integers(1 << 30)), kind="solid")] if cause else []
             seed = 800 + 10 * k + (0 if cause is None else 1 if cause == "heterogeneity" else 2)
+            if k < a.skip:
+                continue
             root = Path(a.out) / f"{cause or 'null'}-{k}"
             paths = dataset(root, seed, eff, a.world_elements, a.fit_elements, pokes)
             from ddsim.io import read_bundle

@@ -238,3 +238,29 @@ def test_example_config_and_its_errors(tmp_path):
     raw["tissue_experiments"]["poke_01"]["depths_m"] = [4.0]
     with pytest.raises(ConfigError, match=r"tissue_experiments\.poke_01\.depths_m\.0"):
         load_config(raw)
+
+
+def test_multiplier_update_under_relaxes_when_newton_fails(coarse_world, monkeypatch):
+    """An augmented Lagrangian update under which Newton does not converge (the contact set
+    chattering at the disc's rim: a 3,000-element world, seed 830, poke_06 at 4 mm, crashed the
+    capture) is retried under-relaxed from the same state; when none converges, the error names
+    the poke and the depth."""
+    import dataclasses
+    import rig.virtual.tissue as rt
+    states, _, _ = poke_at(coarse_world, [0.0, 0.0], [0.004])
+    scene, tol = coarse_world[3], coarse_world[5]
+    orig, seen = scene.solve, []
+
+    def flaky(x0, tol, label="", fail=1):
+        seen.append(scene.probe.lam.copy())
+        y, info = orig(x0, tol, label=label)
+        return (y, dataclasses.replace(info, converged=False)) if len(seen) <= fail else (y, info)
+    monkeypatch.setattr(scene, "solve", flaky)
+    lam0 = scene.probe.lam.copy()
+    y, info = rt._multiplier_update(scene, states[-1], tol, "test depth 4.0 mm")
+    assert info.converged and len(seen) == 2
+    np.testing.assert_allclose(seen[1], lam0 + 0.5 * (seen[0] - lam0))
+    monkeypatch.setattr(scene, "solve", lambda x0, tol, label="": flaky(x0, tol, label, fail=10))
+    scene.probe.lam = lam0
+    with pytest.raises(rt.WorldError, match="test depth 4.0 mm: multiplier update did not converge, under-relaxed"):
+        rt._multiplier_update(scene, states[-1], tol, "test depth 4.0 mm")

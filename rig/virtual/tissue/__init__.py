@@ -235,6 +235,26 @@ def _advance(scene: Scene, x, x_prev, tip_from, tip_to, tol, label, nodes, depth
     return y, i2
 
 
+def _multiplier_update(scene: Scene, x, tol, label, damping=(1.0, 0.5, 0.25)):
+    """One augmented Lagrangian update of the disc's pressures and the equilibrium under it. When
+    Newton does not converge under the full update (the contact set chatters at the rim), the
+    update is under-relaxed, lam_old + w (lam_new - lam_old) for w in `damping`, each from x; the
+    next update goes on from there."""
+    probe = scene.probe
+    lam0 = probe.lam.copy()
+    probe.update_multipliers(x)
+    full = probe.lam.copy()
+    for w in damping:
+        probe.lam = lam0 + w * (full - lam0)
+        y, info = scene.solve(x, tol, label=label)
+        if info.converged:
+            if w < 1.0:
+                log(f"{label}: multiplier update under-relaxed to {w:g} to converge")
+            return y, info
+    raise WorldError(f"{label}: multiplier update did not converge, under-relaxed down to {damping[-1]:g} "
+                     f"(residual {info.grad_norm:.3g} N)")
+
+
 def poke(scene: Scene, rest: np.ndarray, tip0: np.ndarray, axis: np.ndarray, depths, tol: float,
          max_step: float, label: str, pen_tol: float = PEN_TOL_M):
     """States, true axial forces and penetrations at each depth beyond first contact
@@ -259,11 +279,7 @@ def poke(scene: Scene, rest: np.ndarray, tip0: np.ndarray, axis: np.ndarray, dep
             pen = float(max(0.0, -phi.min()))
             if pen < pen_tol:
                 break
-            probe.update_multipliers(x)
-            x, info = scene.solve(x, tol, label=f"{label} depth {d * 1e3:.1f} mm")
-            if not info.converged:
-                raise WorldError(f"{label} depth {d * 1e3:.1f} mm: multiplier update did not converge "
-                                 f"(residual {info.grad_norm:.3g} N)")
+            x, info = _multiplier_update(scene, x, tol, f"{label} depth {d * 1e3:.1f} mm")
             its += info.iterations
         done = d
         _, _, _, axial = scene.energy(x, hessian=False)
