@@ -152,7 +152,7 @@ def _tangent_solve(T, r, red):
     return x, solve
 
 
-CHORD_RANGE = 30.0
+CHORD_RANGE = 30.0      # the chord check starts once the last Newton step is within this many tol
 
 
 def _chord_step(mesh, model, red, u, y, r, solve, tol):
@@ -182,12 +182,12 @@ def _newton_increment(mesh, model, red, u, tol, max_iter, max_halvings, stats):
     solve, step_rel = None, np.inf
     for _ in range(max_iter):
         # a chord step below tol needs the last step to have been near it (convergence is linear)
-        chord = None if solve is None or step_rel > CHORD_RANGE * tol else _chord_step(mesh, model, red, u, y, r,
-                                                                                       solve, tol)
-        if chord is not None:
-            stats["chord_steps"] += 1
-            stats["last_step_rel"] = chord[2]
-            return chord[0], chord[1], True
+        if solve is not None and step_rel <= CHORD_RANGE * tol:
+            chord = _chord_step(mesh, model, red, u, y, r, solve, tol)
+            if chord is not None:
+                stats["chord_steps"] += 1
+                stats["last_step_rel"] = chord[2]
+                return chord[0], chord[1], True
         stats["iterations"] += 1
         try:        # not symmetric, but its pivots are those of a stiffness
             dy, solve = _tangent_solve(st.tangent_matrix(), r, red)
