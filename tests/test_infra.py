@@ -20,6 +20,7 @@ def norm(name):
 def pins(lines, where):
     out = {}
     for line in lines:
+        line = line.split(";")[0].strip()          # an environment marker (mkl: x86-64 only)
         name, sep, version = line.partition("==")
         assert sep and version and not re.search(r"[<>=!~;\s]", version), f"{where}: {line!r} is not an exact pin"
         out[norm(name)] = version

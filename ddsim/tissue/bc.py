@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from ddsim.solve import factorize
+from ddsim import sparse
 
 
 @dataclass
@@ -222,7 +222,8 @@ def solve_linear(K, X, base: Rows, discs, candidates, active=None, max_active=12
             rows = rows + d.rows(X, a)
         red = reduction(V, rows)
         A, rhs = red.reduce(K)
-        lu = factorize(A)
+        red.pattern = sparse.Pattern(A)      # the data-driven Newton factors its tangents on it
+        lu = red.pattern.factor(A, 0)
         u = red.u_g + red.Rf @ lu.solve(rhs)
         if fixed_set:
             break

@@ -14,8 +14,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from ddsim import sparse
 from ddsim.solve import factorize, newton
 from ddsim.tissue import bc, neohookean as nh, rbf
 from ddsim.tissue.linear import parameter_vectors_of, params
@@ -115,41 +117,24 @@ class DataDrivenState:
 
 
 def _tangent_solve(T, r, red):
-    """(R_f^T T R_f)^-1 r by SuperLU with diagonal pivots (partial pivoting if that gives no finite
-    answer), and the factorization's solve for other right-hand sides (the chord check of
-    `_newton_increment`). The fill-reducing ordering depends on the reduced pattern only, so the
-    linear solve's (`red.lu0`, the same pattern) or else the first factorization's is kept on the
-    reduction as a column permutation of R_f: the reduced matrix then comes out ordered (no
-    ordering, no permuting per iteration)."""
-    if getattr(red, "order", None) is None:
-        lu = getattr(red, "lu0", None)
-        if lu is None:
-            A = (red.RfT @ T @ red.Rf).tocsc()
-            lu = factorize(A)
-        red.order = np.argsort(lu.perm_c)
-        red.RfP = red.Rf[:, red.order].tocsr()
-        red.RfPT = red.RfP.T.tocsr()
-        if getattr(red, "lu0", None) is None:       # this tangent's own factorization
-            x = lu.solve(r)
-            if not np.all(np.isfinite(x)):
-                lu = spla.splu(A)
-                x = lu.solve(r)
-            return x, lu.solve
-    A = (red.RfPT @ T @ red.RfP).tocsc()
-    lu = spla.splu(A, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-    z = lu.solve(r[red.order])
-    if not np.all(np.isfinite(z)):
-        lu = spla.splu(A)
-        z = lu.solve(r[red.order])
-    order = red.order
-
-    def solve(b):
-        x = np.empty_like(b)
-        x[order] = lu.solve(b[order])
-        return x
-    x = np.empty_like(r)
-    x[order] = z
-    return x, solve
+    """(R_f^T T R_f)^-1 r, and the factorization's solve for other right-hand sides (the chord check
+    of `_newton_increment`). The reduced pattern is the same at every iteration (and the linear
+    solve's, which analysed it: `red.pattern`), so each tangent costs a numeric factorization only
+    (ddsim.sparse; slot 1, the linear solve's factorization keeps slot 0). A pivot too small for the
+    diagonal order (perturbed, or no finite answer) falls back to SuperLU with partial pivoting, whose
+    failure (singular) raises RuntimeError."""
+    A = red.RfT @ T @ red.Rf
+    try:
+        if getattr(red, "pattern", None) is None:
+            red.pattern = sparse.Pattern(A)
+        fac = red.pattern.factor(A, 1)
+        x = fac.solve(r)
+        if fac.perturbed == 0 and np.all(np.isfinite(x)):
+            return x, fac.solve
+    except RuntimeError:        # PARDISO's own failure: the pivoting LU below decides
+        pass
+    lu = spla.splu(sp.csc_matrix(A))
+    return lu.solve(r), lu.solve
 
 
 CHORD_RANGE = 30.0      # the chord check starts once the last Newton step is within this many tol
@@ -291,7 +276,7 @@ def solve_data_driven(body, exp, fr, model: rbf.RBFModel, active, n_steps=1, max
     Newton step of the model itself is below `tol` times the largest displacement; otherwise the
     first full-load Newton's last iterate (of the attempt from `u0`, else of the last increment
     tried) is returned with `converged` False. `linear`: the bc.LinearSolution of the same active
-    set (as `u0` usually is): the full load's Newton reuses its reduction and fill-reducing ordering."""
+    set (as `u0` usually is): the full load's Newton reuses its reduction and the analysis of its pattern."""
     mesh = body.mesh
     V = mesh.n_vertices
     stats = {"iterations": 0, "halvings": 0, "last_step_rel": 0.0, "cutbacks": 0, "continuation": False,
@@ -299,7 +284,7 @@ def solve_data_driven(body, exp, fr, model: rbf.RBFModel, active, n_steps=1, max
     reds = {}
     if linear is not None:
         red = linear.reduction
-        red.RfT, red.lu0 = red.Rf.T.tocsr(), linear.lu
+        red.RfT = red.Rf.T.tocsr()
         reds[1.0] = red
 
     def red_at(lam):

@@ -1,0 +1,199 @@
+"""Sparse LU of a sequence of matrices on one sparsity pattern (Newton's tangents on one reduction).
+
+The pattern is analysed once (fill-reducing ordering and symbolic factorization) and each matrix
+then costs a numeric factorization only. Backend: MKL PARDISO, sequential (so reruns are
+bit-identical), loaded from the `mkl` wheel's libmkl_rt where it is installed (x86-64); elsewhere,
+or with DDSIM_SPARSE=superlu, SuperLU with the first matrix's MMD ordering kept. On the pillow's
+tangent (1,241 unknowns) a numeric factorization takes 2.1 ms with PARDISO against 4.4 ms with
+SuperLU on the kept ordering (5.7 ms with its own); bench/bench_tissue.py prints the solve's
+figures.
+
+Both take the pattern as structurally symmetric with nonzero diagonal pivots (stiffnesses and
+their tangents): PARDISO perturbs a tiny pivot (and refines the solution) and reports how many it
+perturbed, SuperLU pivots on the diagonal; a caller that needs an exact solve of a nearly
+singular matrix checks `Factor.perturbed` or the solution's finiteness and falls back to a
+pivoting LU (scipy.sparse.linalg.splu).
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import os
+import sys
+import weakref
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+_MKL = None
+
+
+def _mkl():
+    """libmkl_rt with its threading layer set to sequential, or None (then SuperLU)."""
+    global _MKL
+    if _MKL is None:
+        _MKL = False
+        if os.environ.get("DDSIM_SPARSE", "pardiso").lower() != "superlu":
+            names = [os.path.join(sys.prefix, "lib", "libmkl_rt.so.3"), os.path.join(sys.prefix, "lib", "libmkl_rt.so.2"),
+                     ctypes.util.find_library("mkl_rt")]
+            for name in names:
+                if not name or (os.path.isabs(name) and not os.path.exists(name)):
+                    continue
+                try:
+                    lib = ctypes.CDLL(name)
+                except OSError:
+                    continue
+                lib.MKL_Set_Threading_Layer.argtypes = [ctypes.c_int]
+                lib.MKL_Set_Threading_Layer(1)          # MKL_THREADING_SEQUENTIAL
+                lib.pardiso.restype = None
+                _MKL = lib
+                break
+    return _MKL or None
+
+
+def backend():
+    return "pardiso" if _mkl() is not None else "superlu"
+
+
+def _int(v):
+    return ctypes.byref(ctypes.c_int32(v))
+
+
+def _ptr(a):
+    return a.ctypes.data_as(ctypes.c_void_p)
+
+
+def _release(lib, pt, n, ia, ja, slots):
+    err = ctypes.c_int32(0)
+    iparm = np.zeros(64, np.int32)
+    iparm[0], iparm[34] = 1, 1
+    dummy = np.zeros(1)
+    lib.pardiso(_ptr(pt), _int(slots), _int(1), _int(1), _int(-1), _int(n), _ptr(dummy), _ptr(ia), _ptr(ja),
+                None, _int(1), _ptr(iparm), _int(0), _ptr(dummy), _ptr(dummy), ctypes.byref(err))
+
+
+def _csr(A):
+    """A as CSR with sorted indices and every diagonal entry in the pattern (PARDISO needs them;
+    a sparse product drops an entry that sums to exactly zero)."""
+    A = sp.csr_matrix(A, dtype=float)
+    n = A.shape[0]
+    rows = np.repeat(np.arange(n), np.diff(A.indptr))
+    on = A.indices == rows
+    if np.count_nonzero(on) < n:
+        missing = np.setdiff1d(np.arange(n), rows[on])
+        A = sp.csr_matrix((np.r_[A.data, np.zeros(len(missing))],
+                           (np.r_[rows, missing], np.r_[A.indices, missing])), shape=A.shape)
+    if not A.has_sorted_indices:
+        A = A.copy()
+        A.sort_indices()
+    return A
+
+
+class Factor:
+    """The numeric factorization of one matrix: solve(b) for b (n,) or (n, k); trans="T" solves
+    with the transpose. A Pattern slot holds one factorization, so refactoring the slot makes
+    this one stale (solving with it then raises)."""
+
+    def __init__(self, pattern, slot, generation, perturbed, lu=None, order=None):
+        self._pattern, self._slot, self._gen, self.perturbed = pattern, slot, generation, perturbed
+        self._lu, self._order = lu, order
+
+    def solve(self, b, trans="N"):
+        p = self._pattern
+        if p._gen[self._slot] != self._gen:
+            raise RuntimeError("sparse.Factor: its pattern slot was refactored since")
+        b = np.asarray(b, float)
+        if self._lu is not None:                     # SuperLU, on the kept ordering's permutation
+            o = self._order
+            if o is None:
+                return self._lu.solve(b, trans=trans)
+            x = np.empty_like(b)
+            x[o] = self._lu.solve(np.ascontiguousarray(b[o]), trans=trans)
+            return x
+        return p._solve(self._slot, b, trans)
+
+    __call__ = solve
+
+
+class Pattern:
+    """One analysis of A's sparsity pattern, `slots` factorizations on it at a time."""
+
+    def __init__(self, A, slots=2):
+        A = _csr(A)
+        self.n = A.shape[0]
+        self.indptr, self.indices = A.indptr.copy(), A.indices.copy()
+        self.slots = slots
+        self._gen = [0] * slots
+        self._data = [None] * slots
+        self._lib = _mkl()
+        if self._lib is None:
+            lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                           options={"SymmetricMode": True})
+            self._order = o = np.argsort(lu.perm_c)
+            self._first = (A.data.copy(), lu)        # the analysing factorization is the first matrix's
+            # the permuted matrix's CSC data as a gather of A.data (the pattern is fixed)
+            idx = sp.csr_matrix((np.arange(1, A.nnz + 1, dtype=float), A.indices, A.indptr), shape=A.shape)
+            Ap = idx[o][:, o].tocsc()
+            self._perm = (Ap.data.astype(np.int64) - 1, Ap.indices, Ap.indptr)
+            return
+        self._ia, self._ja = self.indptr.astype(np.int32), self.indices.astype(np.int32)
+        self._pt = np.zeros(64, np.int64)
+        self._iparm = np.zeros(64, np.int32)
+        ip = self._iparm
+        ip[0] = 1           # iparm given
+        ip[1] = 2           # nested dissection (METIS)
+        ip[9] = 13          # pivot perturbation 1e-13
+        ip[34] = 1          # zero-based indices
+        self._call(11, 1, A.data)
+        weakref.finalize(self, _release, self._lib, self._pt, self.n, self._ia, self._ja, slots)
+
+    def _call(self, phase, slot, a, b=None, x=None, nrhs=1):
+        err = ctypes.c_int32(0)
+        b = np.zeros(1) if b is None else b
+        x = np.zeros(1) if x is None else x
+        self._lib.pardiso(_ptr(self._pt), _int(self.slots), _int(slot), _int(1), _int(phase), _int(self.n), _ptr(a),
+                          _ptr(self._ia), _ptr(self._ja), None, _int(nrhs), _ptr(self._iparm), _int(0), _ptr(b),
+                          _ptr(x), ctypes.byref(err))
+        if err.value != 0:
+            raise RuntimeError(f"PARDISO phase {phase} failed with error {err.value}")
+
+    def same(self, A):
+        return (A.shape[0] == self.n and np.array_equal(A.indptr, self.indptr)
+                and np.array_equal(A.indices, self.indices))
+
+    def factor(self, A, slot=0):
+        """The factorization of A (same pattern as the analysed one, else a one-off Pattern's)."""
+        A = _csr(A)
+        if not self.same(A):
+            return Pattern(A, 1).factor(A)
+        self._gen[slot] += 1
+        if self._lib is None:
+            first, self._first = self._first, None
+            if first is not None and np.array_equal(first[0], A.data):
+                return Factor(self, slot, self._gen[slot], 0, first[1], None)
+            gather, indices, indptr = self._perm
+            Ap = sp.csc_matrix((A.data[gather], indices, indptr), shape=A.shape)
+            lu = spla.splu(Ap, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+            return Factor(self, slot, self._gen[slot], 0, lu, self._order)
+        data = np.ascontiguousarray(A.data)
+        self._data[slot] = data
+        self._call(22, slot + 1, data)
+        return Factor(self, slot, self._gen[slot], int(self._iparm[13]))
+
+    def _solve(self, slot, b, trans):
+        data = self._data[slot]
+        nrhs = 1 if b.ndim == 1 else b.shape[1]
+        bf = np.asfortranarray(b)
+        x = np.zeros_like(bf, order="F")
+        self._iparm[11] = 2 if trans == "T" else 0
+        try:
+            self._call(33, slot + 1, data, bf, x, nrhs)
+        finally:
+            self._iparm[11] = 0
+        return np.ascontiguousarray(x)
+
+
+def factorize(A):
+    """One matrix's factorization (its own analysis)."""
+    return Pattern(A, 1).factor(A)
