@@ -68,26 +68,38 @@ def _release(lib, pt, n, ia, ja, slots):
     err = ctypes.c_int32(0)
     iparm = np.zeros(64, np.int32)
     iparm[0], iparm[34] = 1, 1
-    dummy = np.zeros(1)
-    lib.pardiso(_ptr(pt), _int(slots), _int(1), _int(1), _int(-1), _int(n), _ptr(dummy), _ptr(ia), _ptr(ja),
-                None, _int(1), _ptr(iparm), _int(0), _ptr(dummy), _ptr(dummy), ctypes.byref(err))
+    a, b, x = np.zeros(len(ja)), np.zeros(n), np.zeros(n)
+    lib.pardiso(_ptr(pt), _int(slots), _int(1), _int(1), _int(-1), _int(n), _ptr(a), _ptr(ia), _ptr(ja),
+                None, _int(1), _ptr(iparm), _int(0), _ptr(b), _ptr(x), ctypes.byref(err))
 
 
 def _csr(A):
-    """A as CSR with sorted indices and every diagonal entry in the pattern (PARDISO needs them;
-    a sparse product drops an entry that sums to exactly zero)."""
     A = sp.csr_matrix(A, dtype=float)
-    n = A.shape[0]
-    rows = np.repeat(np.arange(n), np.diff(A.indptr))
-    on = A.indices == rows
-    if np.count_nonzero(on) < n:
-        missing = np.setdiff1d(np.arange(n), rows[on])
-        A = sp.csr_matrix((np.r_[A.data, np.zeros(len(missing))],
-                           (np.r_[rows, missing], np.r_[A.indices, missing])), shape=A.shape)
     if not A.has_sorted_indices:
         A = A.copy()
         A.sort_indices()
     return A
+
+
+def _keys(indptr, indices, n):
+    """Row-major positions row * n + col of a sorted CSR pattern's entries (increasing)."""
+    return np.repeat(np.arange(len(indptr) - 1, dtype=np.int64), np.diff(indptr)) * n + indices
+
+
+def _symmetric_structure(A):
+    """A (sorted CSR) on the union of its pattern, its transpose's and the diagonal, the added
+    entries explicit zeros: PARDISO's structurally symmetric type reads the pattern as symmetric,
+    and a sparse product drops an entry that sums to exactly zero on one side only (a regular
+    mesh's stiffness has exact zeros where the strain-dependent part of a tangent has none)."""
+    ones = sp.csr_matrix((np.ones(A.nnz), A.indices, A.indptr), shape=A.shape)
+    S = (ones + ones.T + sp.identity(A.shape[0], format="csr")).tocsr()
+    S.sort_indices()
+    if S.nnz == A.nnz:
+        return A
+    data = np.zeros(S.nnz)
+    n = A.shape[0]
+    data[np.searchsorted(_keys(S.indptr, S.indices, n), _keys(A.indptr, A.indices, n))] = A.data
+    return sp.csr_matrix((data, S.indices, S.indptr), shape=A.shape)
 
 
 class Factor:
@@ -120,7 +132,7 @@ class Pattern:
     """One analysis of A's sparsity pattern, `slots` factorizations on it at a time."""
 
     def __init__(self, A, slots=2):
-        A = _csr(A)
+        A = _symmetric_structure(_csr(A))
         self.n = A.shape[0]
         self.indptr, self.indices = A.indptr.copy(), A.indices.copy()
         self.slots = slots
@@ -142,7 +154,8 @@ class Pattern:
         self._iparm = np.zeros(64, np.int32)
         ip = self._iparm
         ip[0] = 1           # iparm given
-        ip[1] = 2           # nested dissection (METIS)
+        ip[1] = 0           # minimum degree: on the pillow, box and face tangents faster than METIS
+                            # (face: analysis 13.0 / 17.8 ms, factorization 11.5 / 16.3 ms, the same fill)
         ip[9] = 13          # pivot perturbation 1e-13
         ip[34] = 1          # zero-based indices
         self._call(11, 1, A.data)
@@ -150,23 +163,39 @@ class Pattern:
 
     def _call(self, phase, slot, a, b=None, x=None, nrhs=1):
         err = ctypes.c_int32(0)
-        b = np.zeros(1) if b is None else b
-        x = np.zeros(1) if x is None else x
+        # full-size b and x in every phase: PARDISO may touch them outside the solve phase
+        b = np.zeros(self.n) if b is None else b
+        x = np.zeros(self.n) if x is None else x
         self._lib.pardiso(_ptr(self._pt), _int(self.slots), _int(slot), _int(1), _int(phase), _int(self.n), _ptr(a),
                           _ptr(self._ia), _ptr(self._ja), None, _int(nrhs), _ptr(self._iparm), _int(0), _ptr(b),
                           _ptr(x), ctypes.byref(err))
         if err.value != 0:
             raise RuntimeError(f"PARDISO phase {phase} failed with error {err.value}")
 
-    def same(self, A):
-        return (A.shape[0] == self.n and np.array_equal(A.indptr, self.indptr)
-                and np.array_equal(A.indices, self.indices))
+    def _data_on_pattern(self, A):
+        """A's values on the analysed pattern (A sorted CSR), or None when A has an entry outside it."""
+        if A.shape[0] == self.n and np.array_equal(A.indptr, self.indptr) and np.array_equal(A.indices, self.indices):
+            return A.data
+        if A.shape[0] != self.n:
+            return None
+        if getattr(self, "_pattern_keys", None) is None:
+            self._pattern_keys = _keys(self.indptr, self.indices, self.n)
+        K, k = self._pattern_keys, _keys(A.indptr, A.indices, self.n)
+        pos = np.minimum(np.searchsorted(K, k), len(K) - 1)
+        if np.any(K[pos] != k):
+            return None
+        data = np.zeros(len(self.indices))
+        data[pos] = A.data
+        return data
 
     def factor(self, A, slot=0):
-        """The factorization of A (same pattern as the analysed one, else a one-off Pattern's)."""
+        """The factorization of A: on the analysed pattern when A's entries lie in it (an entry that
+        summed to zero and was dropped is an explicit zero), else a one-off Pattern's."""
         A = _csr(A)
-        if not self.same(A):
+        values = self._data_on_pattern(A)
+        if values is None:
             return Pattern(A, 1).factor(A)
+        A = sp.csr_matrix((values, self.indices, self.indptr), shape=(self.n, self.n))
         self._gen[slot] += 1
         if self._lib is None:
             first, self._first = self._first, None
@@ -177,6 +206,8 @@ class Pattern:
             lu = spla.splu(Ap, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
             return Factor(self, slot, self._gen[slot], 0, lu, self._order)
         data = np.ascontiguousarray(A.data)
+        if not np.all(np.isfinite(data)):
+            raise RuntimeError("sparse.Pattern.factor: the matrix has non-finite entries")
         self._data[slot] = data
         self._call(22, slot + 1, data)
         return Factor(self, slot, self._gen[slot], int(self._iparm[13]))

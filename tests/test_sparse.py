@@ -103,3 +103,41 @@ def test_tangent_solve_falls_back_to_pivoting_on_a_zero_pivot(backend):
     x, solve = nl._tangent_solve(A, r, Red())
     assert np.allclose(A.toarray() @ x, r, atol=1e-12)
     assert np.allclose(A.toarray() @ solve(r), r, atol=1e-12)
+
+
+def test_a_non_finite_tangent_is_a_failed_solve_not_a_pivot_search(backend):
+    """A diverged trial state gives NaN entries: the solve raises (Newton then reports the
+    increment as failed) instead of handing NaN to a pivoting LU."""
+    A, _ = tangent_like()
+    A = A.copy()
+    A.data[::9] = np.nan
+
+    class Red:
+        Rf = RfT = sp.identity(A.shape[0], format="csr")
+    with pytest.raises(RuntimeError, match="non-finite"):
+        nl._tangent_solve(A, np.ones(A.shape[0]), Red())
+    if backend == "pardiso":
+        with pytest.raises(RuntimeError, match="non-finite"):
+            sparse.Pattern(A).factor(A)
+
+
+def test_an_entry_dropped_on_one_side_keeps_the_pattern_symmetric(backend):
+    """A sparse product drops an entry that sums to exactly zero, and a tangent's non-symmetric
+    part can make that happen on one side only (a regular mesh's stiffness has exact zeros). The
+    factorization reads the pattern as symmetric, so such a matrix is factored on the analysed
+    pattern with the entry as an explicit zero, and a new one-sided pattern gets a symmetric
+    analysis (this crashed PARDISO in bench_tissue.py's interactive poke before)."""
+    A, _ = tangent_like()
+    A = A.tolil()
+    i, j = 3, int(A.rows[3][-1])
+    A[i, j] = 0.0
+    A = A.tocsr()
+    A.eliminate_zeros()
+    assert A[j, i] != 0 and (A != 0).sum() == A.nnz
+    b = np.ones(A.shape[0])
+    full, _ = tangent_like()
+    for P in (sparse.Pattern(full), sparse.Pattern(A)):
+        S = sp.csr_matrix((np.ones(len(P.indices)), P.indices, P.indptr), shape=A.shape)
+        assert abs(S - S.T).nnz == 0                            # the analysed pattern is symmetric
+        x = P.factor(A).solve(b)
+        assert np.abs(A @ x - b).max() < 1e-9 * np.abs(b).max()

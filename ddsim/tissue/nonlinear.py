@@ -122,8 +122,10 @@ def _tangent_solve(T, r, red):
     solve's, which analysed it: `red.pattern`), so each tangent costs a numeric factorization only
     (ddsim.sparse; slot 1, the linear solve's factorization keeps slot 0). A pivot too small for the
     diagonal order (perturbed, or no finite answer) falls back to SuperLU with partial pivoting, whose
-    failure (singular) raises RuntimeError."""
+    failure (singular) raises RuntimeError, as does a tangent with non-finite entries."""
     A = red.RfT @ T @ red.Rf
+    if not np.all(np.isfinite(A.data)):     # a diverged trial state; SuperLU would pivot on NaN
+        raise RuntimeError("the tangent has non-finite entries")
     try:
         if getattr(red, "pattern", None) is None:
             red.pattern = sparse.Pattern(A)
