@@ -4,15 +4,16 @@ The pattern is analysed once (fill-reducing ordering and symbolic factorization)
 then costs a numeric factorization only. Backend: MKL PARDISO, sequential (so reruns are
 bit-identical), loaded from the `mkl` wheel's libmkl_rt where it is installed (x86-64); elsewhere,
 or with DDSIM_SPARSE=superlu, SuperLU with the first matrix's MMD ordering kept. On the pillow's
-tangent (1,241 unknowns) a numeric factorization takes 2.1 ms with PARDISO against 4.4 ms with
-SuperLU on the kept ordering (5.7 ms with its own); bench/bench_tissue.py prints the solve's
-figures.
+tangent (1,241 unknowns, timed alone) a numeric factorization takes 2.1-2.5 ms with PARDISO
+against 4.4 ms with SuperLU on the kept ordering (5.7 ms with its own); the analysis ~3 ms.
+docs/tissue.md has the solve's figures.
 
-Both take the pattern as structurally symmetric with nonzero diagonal pivots (stiffnesses and
-their tangents): PARDISO perturbs a tiny pivot (and refines the solution) and reports how many it
-perturbed, SuperLU pivots on the diagonal; a caller that needs an exact solve of a nearly
-singular matrix checks `Factor.perturbed` or the solution's finiteness and falls back to a
-pivoting LU (scipy.sparse.linalg.splu).
+The analysed pattern is made structurally symmetric with its diagonal (PARDISO's type 1 reads it
+so); a matrix whose entries lie in it is factored there, missing entries as zeros. Pivots are
+taken on the diagonal (stiffnesses and their tangents): PARDISO perturbs a tiny pivot (and
+refines the solution) and reports how many it perturbed in `Factor.perturbed`; a caller that
+needs an exact solve of a nearly singular matrix checks it, or the solution's finiteness, and
+falls back to a pivoting LU (scipy.sparse.linalg.splu).
 """
 from __future__ import annotations
 
@@ -131,8 +132,9 @@ class Factor:
 class Pattern:
     """One analysis of A's sparsity pattern, `slots` factorizations on it at a time."""
 
-    def __init__(self, A, slots=2):
-        A = _symmetric_structure(_csr(A))
+    def __init__(self, A, slots=2, symmetric=False):
+        """`symmetric`: A's pattern is known to be symmetric with its diagonal (bc.Reduction.structure)."""
+        A = _csr(A) if symmetric else _symmetric_structure(_csr(A))
         self.n = A.shape[0]
         self.indptr, self.indices = A.indptr.copy(), A.indices.copy()
         self.slots = slots
@@ -178,12 +180,17 @@ class Pattern:
             return A.data
         if A.shape[0] != self.n:
             return None
-        if getattr(self, "_pattern_keys", None) is None:
-            self._pattern_keys = _keys(self.indptr, self.indices, self.n)
-        K, k = self._pattern_keys, _keys(A.indptr, A.indices, self.n)
-        pos = np.minimum(np.searchsorted(K, k), len(K) - 1)
-        if np.any(K[pos] != k):
-            return None
+        last = getattr(self, "_last_embedding", None)        # Newton's tangents drop the same entries
+        if last is not None and np.array_equal(A.indptr, last[0]) and np.array_equal(A.indices, last[1]):
+            pos = last[2]
+        else:
+            if getattr(self, "_pattern_keys", None) is None:
+                self._pattern_keys = _keys(self.indptr, self.indices, self.n)
+            K, k = self._pattern_keys, _keys(A.indptr, A.indices, self.n)
+            pos = np.minimum(np.searchsorted(K, k), len(K) - 1)
+            if np.any(K[pos] != k):
+                return None
+            self._last_embedding = (A.indptr.copy(), A.indices.copy(), pos)
         data = np.zeros(len(self.indices))
         data[pos] = A.data
         return data

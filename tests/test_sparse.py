@@ -6,7 +6,7 @@ import pytest
 import scipy.sparse as sp
 
 from ddsim import sparse
-from ddsim.tissue import fem, nonlinear as nl
+from ddsim.tissue import bc, fem, nonlinear as nl
 
 
 @pytest.fixture(params=["pardiso", "superlu"])
@@ -39,6 +39,12 @@ def tangent_like(seed=0, n_side=5):
     A2 = A.copy()
     A2.data = A2.data * (1 + 0.2 * rng.random(A2.nnz))
     return A, A2
+
+
+def identity_reduction(n):
+    red = bc.Reduction(np.zeros(n), sp.identity(n, format="csr"), np.zeros(n, bool))
+    red.RfT = red.Rf
+    return red
 
 
 def test_solves_match_a_dense_solve(backend):
@@ -97,10 +103,8 @@ def test_tangent_solve_falls_back_to_pivoting_on_a_zero_pivot(backend):
     A = sp.csr_matrix((D[rows, cols], (rows, cols)), shape=D.shape)
     A.data[A.data == 0] = 0.0
     assert A.nnz == mask.sum()
-    class Red:
-        Rf = RfT = sp.identity(2 * m, format="csr")
     r = np.arange(1.0, 2 * m + 1)
-    x, solve = nl._tangent_solve(A, r, Red())
+    x, solve = nl._tangent_solve(A, r, identity_reduction(2 * m))
     assert np.allclose(A.toarray() @ x, r, atol=1e-12)
     assert np.allclose(A.toarray() @ solve(r), r, atol=1e-12)
 
@@ -112,10 +116,8 @@ def test_a_non_finite_tangent_is_a_failed_solve_not_a_pivot_search(backend):
     A = A.copy()
     A.data[::9] = np.nan
 
-    class Red:
-        Rf = RfT = sp.identity(A.shape[0], format="csr")
     with pytest.raises(RuntimeError, match="non-finite"):
-        nl._tangent_solve(A, np.ones(A.shape[0]), Red())
+        nl._tangent_solve(A, np.ones(A.shape[0]), identity_reduction(A.shape[0]))
     if backend == "pardiso":
         with pytest.raises(RuntimeError, match="non-finite"):
             sparse.Pattern(A).factor(A)

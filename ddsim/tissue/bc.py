@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from ddsim import sparse
+from ddsim.solve import factorize
 
 
 @dataclass
@@ -40,6 +40,15 @@ class Reduction:
     u_g: np.ndarray
     Rf: sp.csr_matrix
     constrained: np.ndarray         # (V,) bool, vertex has at least one row
+
+    def structure(self, K):
+        """The pattern of R_f^T K R_f from K's pattern alone (ones; |R_f|): what the values of any
+        matrix on K's pattern reduce into. The product of the values drops an entry that sums to
+        exactly zero (a regular mesh's K has such entries where a tangent has none). Symmetric with
+        its diagonal when K's pattern is."""
+        ones = sp.csr_matrix((np.ones(len(K.indices)), K.indices, K.indptr), shape=K.shape)
+        R = abs(self.Rf)
+        return R.T @ ones @ R
 
     def reduce(self, K, f=None):
         """Reduced matrix and right-hand side R_f^T K R_f, R_f^T (f - K u_g)."""
@@ -222,8 +231,7 @@ def solve_linear(K, X, base: Rows, discs, candidates, active=None, max_active=12
             rows = rows + d.rows(X, a)
         red = reduction(V, rows)
         A, rhs = red.reduce(K)
-        red.pattern = sparse.Pattern(A)      # the data-driven Newton factors its tangents on it
-        lu = red.pattern.factor(A, 0)
+        lu = factorize(A)
         u = red.u_g + red.Rf @ lu.solve(rhs)
         if fixed_set:
             break

@@ -118,18 +118,19 @@ class DataDrivenState:
 
 def _tangent_solve(T, r, red):
     """(R_f^T T R_f)^-1 r, and the factorization's solve for other right-hand sides (the chord check
-    of `_newton_increment`). The reduced pattern is the same at every iteration (and the linear
-    solve's, which analysed it: `red.pattern`), so each tangent costs a numeric factorization only
-    (ddsim.sparse; slot 1, the linear solve's factorization keeps slot 0). A pivot too small for the
-    diagonal order (perturbed, or no finite answer) falls back to SuperLU with partial pivoting, whose
-    failure (singular) raises RuntimeError, as does a tangent with non-finite entries."""
+    of `_newton_increment`). The reduced pattern is the same at every iteration, so it is analysed
+    at the reduction's first tangent (`red.pattern`) and each tangent costs a numeric factorization
+    only (ddsim.sparse). A pivot too small for the diagonal order (perturbed, or no finite answer)
+    falls back to SuperLU with partial pivoting, whose failure (singular) raises RuntimeError, as
+    does a tangent with non-finite entries. (Sharing the analysis with the linear start's K was
+    tried: it made every linear solve ~2 ms dearer, the linear model's and the fits' included.)"""
     A = red.RfT @ T @ red.Rf
     if not np.all(np.isfinite(A.data)):     # a diverged trial state; SuperLU would pivot on NaN
         raise RuntimeError("the tangent has non-finite entries")
     try:
         if getattr(red, "pattern", None) is None:
-            red.pattern = sparse.Pattern(A)
-        fac = red.pattern.factor(A, 1)
+            red.pattern = sparse.Pattern(red.structure(T), slots=1, symmetric=True)
+        fac = red.pattern.factor(A)
         x = fac.solve(r)
         if fac.perturbed == 0 and np.all(np.isfinite(x)):
             return x, fac.solve
@@ -278,7 +279,7 @@ def solve_data_driven(body, exp, fr, model: rbf.RBFModel, active, n_steps=1, max
     Newton step of the model itself is below `tol` times the largest displacement; otherwise the
     first full-load Newton's last iterate (of the attempt from `u0`, else of the last increment
     tried) is returned with `converged` False. `linear`: the bc.LinearSolution of the same active
-    set (as `u0` usually is): the full load's Newton reuses its reduction and the analysis of its pattern."""
+    set (as `u0` usually is): the full load's Newton reuses its reduction."""
     mesh = body.mesh
     V = mesh.n_vertices
     stats = {"iterations": 0, "halvings": 0, "last_step_rel": 0.0, "cutbacks": 0, "continuation": False,
