@@ -230,8 +230,3 @@ class Pattern:
         finally:
             self._iparm[11] = 0
         return np.ascontiguousarray(x)
-
-
-def factorize(A):
-    """One matrix's factorization (its own analysis)."""
-    return Pattern(A, 1).factor(A)
