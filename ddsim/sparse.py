@@ -141,15 +141,8 @@ class Pattern:
         self._gen = [0] * slots
         self._data = [None] * slots
         self._lib = _mkl()
-        if self._lib is None:
-            lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                           options={"SymmetricMode": True})
-            self._order = o = np.argsort(lu.perm_c)
-            self._first = (A.data.copy(), lu)        # the analysing factorization is the first matrix's
-            # the permuted matrix's CSC data as a gather of A.data (the pattern is fixed)
-            idx = sp.csr_matrix((np.arange(1, A.nnz + 1, dtype=float), A.indices, A.indptr), shape=A.shape)
-            Ap = idx[o][:, o].tocsc()
-            self._perm = (Ap.data.astype(np.int64) - 1, Ap.indices, Ap.indptr)
+        if self._lib is None:           # SuperLU orders at the first factorization (a pattern of
+            self._order = None          # ones, as from bc.Reduction.structure, is singular)
             return
         self._ia, self._ja = self.indptr.astype(np.int32), self.indices.astype(np.int32)
         self._pt = np.zeros(64, np.int64)
@@ -205,9 +198,15 @@ class Pattern:
         A = sp.csr_matrix((values, self.indices, self.indptr), shape=(self.n, self.n))
         self._gen[slot] += 1
         if self._lib is None:
-            first, self._first = self._first, None
-            if first is not None and np.array_equal(first[0], A.data):
-                return Factor(self, slot, self._gen[slot], 0, first[1], None)
+            if self._order is None:     # MMD on the first matrix; later ones are factored in its order
+                lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                               options={"SymmetricMode": True})
+                self._order = o = np.argsort(lu.perm_c)
+                # the permuted matrix's CSC data as a gather of A.data (the pattern is fixed)
+                idx = sp.csr_matrix((np.arange(1, A.nnz + 1, dtype=float), A.indices, A.indptr), shape=A.shape)
+                Ap = idx[o][:, o].tocsc()
+                self._perm = (Ap.data.astype(np.int64) - 1, Ap.indices, Ap.indptr)
+                return Factor(self, slot, self._gen[slot], 0, lu, None)
             gather, indices, indptr = self._perm
             Ap = sp.csc_matrix((A.data[gather], indices, indptr), shape=A.shape)
             lu = spla.splu(Ap, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})

@@ -143,3 +143,16 @@ def test_an_entry_dropped_on_one_side_keeps_the_pattern_symmetric(backend):
         assert abs(S - S.T).nnz == 0                            # the analysed pattern is symmetric
         x = P.factor(A).solve(b)
         assert np.abs(A @ x - b).max() < 1e-9 * np.abs(b).max()
+
+
+def test_the_tangent_solve_factors_on_the_reductions_structure(backend):
+    """Newton's tangents are factored on the pattern analysed from the reduction's structure (a
+    matrix of ones, singular as it stands), not by the pivoting fallback."""
+    A, A2 = tangent_like()
+    red = identity_reduction(A.shape[0])
+    b = np.ones(A.shape[0])
+    for M in (A, A2):
+        x, solve = nl._tangent_solve(M, b, red)
+        assert isinstance(solve.__self__, sparse.Factor)
+        assert np.abs(M @ x - b).max() < 1e-9
+    assert red.pattern is not None
