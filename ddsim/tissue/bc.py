@@ -104,10 +104,11 @@ def reduction(n_vertices, rows: Rows) -> Reduction:
             free[sel, :3 - k] = np.swapaxes(U[:, :, k:], 1, 2)
             mask[sel, :3 - k] = True
     vi, ki = np.nonzero(mask)
-    cols = np.arange(len(vi))
     data = free[vi, ki]                               # (nf, 3)
-    Rf = sp.csr_matrix((data.ravel(), ((3 * vi[:, None] + np.arange(3)).ravel(), np.repeat(cols, 3))),
-                       shape=(3 * V, len(vi)))
+    # without the exact zeros (a free vertex's identity has two per column), which every product
+    # with R_f would carry: the reduced K and the tangents' reductions cost a third less
+    c, i = np.nonzero(data)
+    Rf = sp.csr_matrix((data[c, i], (3 * vi[c] + i, c)), shape=(3 * V, len(vi)))
     return Reduction(u_g, Rf, count > 0)
 
 
