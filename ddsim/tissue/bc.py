@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
+from ddsim import sparse
 from ddsim.solve import factorize
 
 
@@ -217,9 +218,25 @@ class LinearSolution:
     iterations: int = 1
 
 
-def solve_linear(K, X, base: Rows, discs, candidates, active=None, max_active=12, tol=1e-9):
+def _factor_analysed(red, K, A):
+    """A = R_f^T K R_f factored on the reduction's analysed pattern (ddsim.sparse, slot 0; the
+    nonlinear solve's tangents on the same reduction take the last slot and skip the analysis),
+    or by SuperLU where PARDISO perturbs a pivot or fails."""
+    red.pattern = sparse.Pattern(red.structure(K), slots=2, symmetric=True)
+    try:
+        fac = red.pattern.factor(A, 0)
+        if fac.perturbed == 0:
+            return fac
+    except RuntimeError:
+        pass
+    return factorize(A)
+
+
+def solve_linear(K, X, base: Rows, discs, candidates, active=None, max_active=12, tol=1e-9, analysed=False):
     """Quasi-static linear solve x = K^-1 (F_ext + F_other) + x0 (eq. 4), with the unilateral discs
-    found by an active-set loop (start: the vertices beyond the disc plane at rest)."""
+    found by an active-set loop (start: the vertices beyond the disc plane at rest). `analysed`:
+    each reduction's pattern is analysed for the nonlinear solve that starts from this one
+    (`_factor_analysed`); linear solves alone keep SuperLU, cheaper without the analysis."""
     V = len(X)
     if active is None:
         active = [c[d.gap(X[c]) > 0] for d, c in zip(discs, candidates)]
@@ -232,8 +249,11 @@ def solve_linear(K, X, base: Rows, discs, candidates, active=None, max_active=12
             rows = rows + d.rows(X, a)
         red = reduction(V, rows)
         A, rhs = red.reduce(K)
-        lu = factorize(A)
+        lu = _factor_analysed(red, K, A) if analysed else factorize(A)
         u = red.u_g + red.Rf @ lu.solve(rhs)
+        if analysed and not np.all(np.isfinite(u)):
+            lu = factorize(A)
+            u = red.u_g + red.Rf @ lu.solve(rhs)
         if fixed_set:
             break
         f = K @ u

@@ -41,11 +41,12 @@ def q_of(E, nu, n):
     return np.concatenate([np.log(E), np.log(2 * nu / (1 - 2 * nu))])
 
 
-def forward(body, exp, fr, E, nu, active=None, K=None):
+def forward(body, exp, fr, E, nu, active=None, K=None, analysed=False):
     """Linear solve of one frame: eq. (4) with the supports and the measured disc(s); `K`: the
-    stiffness K(E, nu) when the caller has it (the same for every frame of a body)."""
+    stiffness K(E, nu) when the caller has it (the same for every frame of a body); `analysed`:
+    the start of a nonlinear solve (bc.solve_linear)."""
     K = body.mesh.stiffness(E, nu) if K is None else K
-    sol = bc.solve_linear(K, body.X, exp.base, fr.discs, fr.candidates, active=active)
+    sol = bc.solve_linear(K, body.X, exp.base, fr.discs, fr.candidates, active=active, analysed=analysed)
     sol.K = K
     return sol
 

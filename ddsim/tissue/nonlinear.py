@@ -54,12 +54,13 @@ def _feature_matrix(mesh):
     return Bf
 
 
-def _stacked_stiffness(mesh):
-    """[K^G_e; K^H_e] (n, 24, 12), so that both products with u_e are one batched matmul (cached)."""
-    KGH = getattr(mesh, "_KGH", None)
-    if KGH is None:
-        KGH = mesh._KGH = np.concatenate([mesh.KG, mesh.KH], axis=1)
-    return KGH
+def _stacked_operators(mesh):
+    """[Bf_e; K^G_e; K^H_e] (n, 30, 12), so that a state's strain and both stiffness products with
+    u_e are one batched matmul (cached)."""
+    S = getattr(mesh, "_BKGH", None)
+    if S is None:
+        S = mesh._BKGH = np.concatenate([_feature_matrix(mesh), mesh.KG, mesh.KH], axis=1)
+    return S
 
 
 class DataDrivenState:
@@ -70,14 +71,13 @@ class DataDrivenState:
     def __init__(self, mesh, model: rbf.RBFModel, u):
         n = mesh.n_elements
         self.mesh, self.model, self.u = mesh, model, np.asarray(u, float).ravel()
-        self.eps = mesh.strain(self.u)
+        # f = sum_e K_e u_e element by element: the line search's trial states need f alone, so the
+        # global K (and the RBF's strain gradient) wait until a tangent is asked for
+        BKu = (_stacked_operators(mesh) @ mesh.element_vectors(self.u)[:, :, None])[:, :, 0]
+        self.eps, self._KGu, self._KHu = BKu[:, :6], BKu[:, 6:18], BKu[:, 18:]
         self._dist = rbf.distances(model, self.eps)          # kept for the gradient if a tangent is asked for
         q = rbf.evaluate(model, self.eps, self._dist)                       # (n, 2)
         self.E, self.nu = params(q.T.ravel(), n)
-        # f = sum_e K_e u_e element by element: the line search's trial states need f alone, so the
-        # global K (and the RBF's strain gradient) wait until a tangent is asked for
-        KGHu = (_stacked_stiffness(mesh) @ mesh.element_vectors(self.u)[:, :, None])[:, :, 0]
-        self._KGu, self._KHu = KGHu[:, :12], KGHu[:, 12:]
         self._c = self.E / ((1 + self.nu) * (1 - 2 * self.nu))
         self.f = np.bincount(mesh.dofs.ravel(), (self._c[:, None] * (self._KGu + self.nu[:, None] * self._KHu)).ravel(),
                              minlength=3 * mesh.n_vertices)
@@ -130,7 +130,7 @@ def _tangent_solve(T, r, red):
     try:
         if getattr(red, "pattern", None) is None:
             red.pattern = sparse.Pattern(red.structure(T), slots=1, symmetric=True)
-        fac = red.pattern.factor(A)
+        fac = red.pattern.factor(A, red.pattern.slots - 1)      # the linear start's K keeps slot 0
         x = fac.solve(r)
         if fac.perturbed == 0 and np.all(np.isfinite(x)):
             return x, fac.solve

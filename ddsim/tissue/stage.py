@@ -181,7 +181,7 @@ class Simulator:
     def frame(self, e, fr, u0=None):
         if self._K is None:         # the linear start's stiffness is the same for every frame
             self._K = self.body.mesh.stiffness(self.E, self.nu)
-        lsol = lin.forward(self.body, e, fr, self.E, self.nu, K=self._K)
+        lsol = lin.forward(self.body, e, fr, self.E, self.nu, K=self._K, analysed=self.name == "data_driven")
         act = lsol.active
         if self.name == "linear":
             return lsol.u, lsol.force
