@@ -51,9 +51,10 @@ class Reduction:
         R = abs(self.Rf)
         return R.T @ ones @ R
 
-    def reduce(self, K, f=None):
-        """Reduced matrix and right-hand side R_f^T K R_f, R_f^T (f - K u_g)."""
-        A = (self.Rf.T @ K @ self.Rf).tocsc()
+    def reduce(self, K, f=None, fmt="csc"):
+        """Reduced matrix (in `fmt`: SuperLU's csc, PARDISO's csr) and right-hand side R_f^T K R_f,
+        R_f^T (f - K u_g)."""
+        A = (self.Rf.T @ K @ self.Rf).asformat(fmt)
         rhs = -(self.Rf.T @ (K @ self.u_g))
         if f is not None:
             rhs = rhs + self.Rf.T @ f
@@ -248,7 +249,7 @@ def solve_linear(K, X, base: Rows, discs, candidates, active=None, max_active=12
         for d, a in zip(discs, active):
             rows = rows + d.rows(X, a)
         red = reduction(V, rows)
-        A, rhs = red.reduce(K)
+        A, rhs = red.reduce(K, fmt="csr" if analysed else "csc")
         lu = _factor_analysed(red, K, A) if analysed else factorize(A)
         u = red.u_g + red.Rf @ lu.solve(rhs)
         if analysed and not np.all(np.isfinite(u)):
