@@ -4,6 +4,7 @@ data are still to come (see docs/tissue.md)."""
 import numpy as np
 import pytest
 
+from ddsim import sparse
 from ddsim.tissue import linear, models, nonlinear as nl
 
 
@@ -209,3 +210,41 @@ def test_chord_check_saves_the_confirming_factorization(pillow, monkeypatch):
         assert np.isclose(a.force[0], b.force[0], rtol=2e-3)
     print("factorizations with / without the chord check:", [a.iterations for a in runs[True]],
           [b.iterations for b in runs[False]])
+
+
+def test_the_analysed_linear_start_is_the_same_solve_with_one_analysis(pillow, monkeypatch):
+    """The data-driven frame's linear start factors K on the reduction's analysed pattern
+    (bc.solve_linear(analysed=True)) and Newton's tangents reuse that analysis: the same linear
+    state and the same equilibrium as with SuperLU's start, and no second analysis."""
+    body, exp = pillow
+    n = body.mesh.n_elements
+    qs = [linear.q_of(2e4 * (1 + 30 * np.linalg.norm(body.mesh.strain(linear.forward(body, exp, fr, 2e4, 0.35).u),
+                                                     axis=1)), 0.35, n) for fr in exp.frames]
+    sols = [linear.forward(body, exp, fr, *linear.params(q, n)) for fr, q in zip(exp.frames, qs)]
+    model = models.build_rbf(np.array([body.mesh.strain(s.u) for s in sols]), qs, n, merge_radius=0.0)
+    analyses = []
+    orig = sparse.Pattern.__init__
+
+    def counted(self, *a, **k):
+        analyses.append(1)
+        orig(self, *a, **k)
+    monkeypatch.setattr(sparse.Pattern, "__init__", counted)
+    assert all(np.all(s.reduction.Rf.data != 0) for s in sols)          # R_f carries no exact zeros
+    for fr in exp.frames:
+        plain = linear.forward(body, exp, fr, 2e4, 0.35)
+        analyses.clear()
+        lsol = linear.forward(body, exp, fr, 2e4, 0.35, analysed=True)
+        assert len(analyses) == lsol.iterations                            # one per active set tried
+        red = lsol.reduction
+        assert isinstance(lsol.lu, sparse.Factor) and red.pattern.slots == 2
+        assert [list(a) for a in lsol.active] == [list(a) for a in plain.active]
+        assert np.abs(lsol.u - plain.u).max() <= 1e-10 * np.abs(plain.u).max()
+        out = nl.solve_data_driven(body, exp, fr, model, lsol.active, u0=lsol.u, linear=lsol, continuation=())
+        assert len(analyses) == lsol.iterations and red.pattern is lsol.reduction.pattern   # no new analysis
+        ref = nl.solve_data_driven(body, exp, fr, model, plain.active, u0=plain.u, linear=plain, continuation=())
+        assert out.extra["converged"] and ref.extra["converged"] and out.iterations == ref.iterations
+        assert np.abs(out.u - ref.u).max() <= 1e-9 * np.abs(ref.u).max()
+        # the linear start's factorization (slot 0) stays valid after the tangents (slot 1)
+        b = np.ones(red.Rf.shape[1])
+        A = (red.Rf.T @ lsol.K @ red.Rf).tocsr()
+        assert np.abs(A @ lsol.lu.solve(b) - b).max() <= 1e-9
