@@ -182,17 +182,22 @@ def test_an_example_informs_the_elements_under_its_disc(box_pokes):
         assert np.corrcoef(h, d)[0, 1] < -0.2
 
 
+def stiffening_model(body, exp):
+    """Examples of a strain-stiffening secant law, E = E0 (1 + 30 |eps|) at each frame's linear
+    strain (Newton from the homogeneous linear state takes steps): (the RBF model, the examples'
+    linear solutions)."""
+    n = body.mesh.n_elements
+    qs = [linear.q_of(2e4 * (1 + 30 * np.linalg.norm(body.mesh.strain(linear.forward(body, exp, fr, 2e4, 0.35).u),
+                                                     axis=1)), 0.35, n) for fr in exp.frames]
+    sols = [linear.forward(body, exp, fr, *linear.params(q, n)) for fr, q in zip(exp.frames, qs)]
+    return models.build_rbf(np.array([body.mesh.strain(s.u) for s in sols]), qs, n, merge_radius=0.0), sols
+
+
 def test_chord_check_saves_the_confirming_factorization(pillow, monkeypatch):
     """Newton's last step may be a chord step (the last factorization, one back-substitution) when
     that step is already below tol: the same equilibrium to within tol, fewer factorizations."""
     body, exp = pillow
-    n = body.mesh.n_elements
-    # examples of a strain-stiffening secant law, E = E0 (1 + 30 |eps|) at each frame's linear strain:
-    # Newton from the homogeneous linear state takes steps
-    qs = [linear.q_of(2e4 * (1 + 30 * np.linalg.norm(body.mesh.strain(linear.forward(body, exp, fr, 2e4, 0.35).u),
-                                                     axis=1)), 0.35, n) for fr in exp.frames]
-    sols = [linear.forward(body, exp, fr, *linear.params(q, n)) for fr, q in zip(exp.frames, qs)]
-    model = models.build_rbf(np.array([body.mesh.strain(s.u) for s in sols]), qs, n, merge_radius=0.0)
+    model, _ = stiffening_model(body, exp)
     runs = {}
     for chord in (True, False):
         if not chord:
@@ -217,11 +222,7 @@ def test_the_analysed_linear_start_is_the_same_solve_with_one_analysis(pillow, m
     (bc.solve_linear(analysed=True)) and Newton's tangents reuse that analysis: the same linear
     state and the same equilibrium as with SuperLU's start, and no second analysis."""
     body, exp = pillow
-    n = body.mesh.n_elements
-    qs = [linear.q_of(2e4 * (1 + 30 * np.linalg.norm(body.mesh.strain(linear.forward(body, exp, fr, 2e4, 0.35).u),
-                                                     axis=1)), 0.35, n) for fr in exp.frames]
-    sols = [linear.forward(body, exp, fr, *linear.params(q, n)) for fr, q in zip(exp.frames, qs)]
-    model = models.build_rbf(np.array([body.mesh.strain(s.u) for s in sols]), qs, n, merge_radius=0.0)
+    model, sols = stiffening_model(body, exp)
     analyses = []
     orig = sparse.Pattern.__init__
 
