@@ -209,3 +209,35 @@ def test_noise_z_is_calibrated_and_not_bounded_by_few_frames():
     print(f"noise z {z:.1f}, paired z {zp:.2f}; unrelated changes: z mean {zs.mean():.2f}, sd {zs.std():.2f}, "
           f"> 2.5 in {np.mean(zs > 2.5):.1%}")
     assert zp < 2.5 < z
+
+
+def test_stiffening_frame_solve_has_one_analysis_and_an_exact_jacobian(box_pokes, monkeypatch):
+    """A stiffening frame's Newton factors its tangents on one analysis of the reduction
+    (ddsim.sparse), and the factorization FrameSol keeps for the sensitivities gives d residual /
+    d a equal to a finite difference of re-solved frames (the direct solve; the adjoint's
+    transposed solves agree with it)."""
+    from ddsim import sparse
+    from ddsim.diagnose import solid
+    from ddsim.tissue import linear as lin
+    body, exp = box_pokes((4e-3, 3e-3))
+    fr = exp.frames[0]
+    act = lin.forward(body, exp, fr, 2e4, 0.35).active
+    spec = solid.Spec(np.append(lin.q_of(2e4, 0.35, 1), 60.0), ("strain_stiffening",))
+    analyses = []
+    orig = sparse.Pattern.__init__
+    monkeypatch.setattr(sparse.Pattern, "__init__", lambda self, *a, **k: (analyses.append(1), orig(self, *a, **k))[1])
+    sol = solid.solve_frame(body, exp, fr, spec, act)
+    assert sol.iterations >= 2 and len(analyses) == 1 and isinstance(sol.lu, sparse.Factor)
+
+    def rows(s):
+        return np.concatenate([exp.misfit(s.u, fr).ravel() / exp.sigma_x, (s.force - fr.force) / exp.sigma_force(fr.force)])
+    dF = solid.parameter_forces(body, spec, sol)[:, 2:3]                  # the stiffening's column
+    J = solid.response(body, exp, fr, sol, act, dF)[:, 0]
+    h = 1.0
+    up, dn = (solid.solve_frame(body, exp, fr, solid.Spec(np.append(spec.theta[:2], 60.0 + s * h), spec.causes), act)
+              for s in (1, -1))
+    fd = (rows(up) - rows(dn)) / (2 * h)
+    assert np.abs(fd).max() > 1e-3                                        # a is seen by the data
+    assert np.abs(J - fd).max() <= 1e-4 * np.abs(fd).max()
+    W, sel = solid.adjoint(body, exp, fr, sol, act)
+    assert np.abs(W.T @ dF[:, 0] - J).max() <= 1e-8 * np.abs(J).max()

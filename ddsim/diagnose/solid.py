@@ -28,6 +28,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy import stats
 
+from ddsim import sparse
 from ddsim.diagnose.fitting import log
 from ddsim.solve import factorize
 from ddsim.tissue import bc, linear as lin, nonlinear as nl, regions, stage
@@ -126,20 +127,15 @@ class FrameSol:
     iterations: int = 0
 
 
-def strain_sq(mesh, u):
-    """|eps_e|_F^2 per element from the linear strain (notes ch. 4 strain vector)."""
-    eps = mesh.strain(u)
-    return eps, np.einsum("nk,k,nk->n", eps, VOIGT_W, eps)
-
-
 def _state(mesh, E0, nu, a, u):
     """Internal forces f = sum_e E_e(u) K^_e u_e of the secant law E_e = E0_e (1 + a q_e(u)) and
     the pieces of its tangent."""
-    eps, q = strain_sq(mesh, u)
+    # the strain and both stiffness products in one batched matmul (einsum took a tenth of a diagnosis)
+    BKu = (nl._stacked_operators(mesh) @ mesh.element_vectors(u)[:, :, None])[:, :, 0]
+    eps, KGu, KHu = BKu[:, :6], BKu[:, 6:18], BKu[:, 18:]
+    q = np.einsum("nk,k,nk->n", eps, VOIGT_W, eps)
     mult = 1.0 + a * q
     E = E0 * mult
-    ue = mesh.element_vectors(u)
-    KGu, KHu = np.einsum("nij,nj->ni", mesh.KG, ue), np.einsum("nij,nj->ni", mesh.KH, ue)
     vE, vN = lin.parameter_vectors_of(KGu, KHu, E, np.full(len(E), nu))
     f = np.bincount(mesh.dofs.ravel(), vE.ravel(), minlength=3 * mesh.n_vertices)
     return eps, q, mult, E, vE, vN, f
@@ -168,6 +164,31 @@ def element_moduli(spec: Spec, n):
 def _lu(A, symmetric):
     A = sp.csc_matrix(A)
     return factorize(A) if symmetric else spla.splu(A, permc_spec="MMD_AT_PLUS_A")
+
+
+def _newton_factors(mesh, red, symmetric):
+    """A factorization function for one Newton solve's reduced tangents, all on one analysis of the
+    reduction's structure (ddsim.sparse: PARDISO's numeric factorization only; SuperLU, with
+    partial pivoting when not symmetric, took a third of a stiffening diagnosis). Each solve gets
+    its own Pattern: its last factorization stays in FrameSol for the adjoint while other solves
+    use the same reduction. A perturbed pivot or a PARDISO failure falls back to `_lu`."""
+    P = None
+
+    def factor(A):
+        nonlocal P
+        try:
+            if P is None:
+                S = getattr(red, "_structure", None)
+                if S is None:
+                    S = red._structure = red.structure(mesh.pattern)
+                P = sparse.Pattern(S, slots=1, symmetric=True)
+            f = P.factor(A)
+            if f.perturbed == 0:
+                return f
+        except RuntimeError:
+            pass
+        return _lu(A, symmetric)
+    return factor
 
 
 # --- the Neo-Hookean baseline ----------------------------------------------------------------------
@@ -255,9 +276,10 @@ def solve_frame_nh(body, e, fr, spec: Spec, active, u0, red, tol=1e-9, max_iter=
         st = nh_state(mesh, mu, lam, a, X + u)
     if st is None:
         raise RuntimeError(f"{e.name} frame {fr.index}: no non-inverted start")
+    newton_lu = _newton_factors(mesh, red, True)
     while True:
         g = RfT @ st["f"]
-        lu = _lu(RfT @ st["H"] @ Rf, True)
+        lu = newton_lu(RfT @ st["H"] @ Rf)
         if it >= max_iter:
             break
         dy = -lu.solve(g)
@@ -278,7 +300,7 @@ def solve_frame_nh(body, e, fr, spec: Spec, active, u0, red, tol=1e-9, max_iter=
         it += 1
         if step * t < tol:
             g = RfT @ st["f"]
-            lu = _lu(RfT @ st["H"] @ Rf, True)
+            lu = newton_lu(RfT @ st["H"] @ Rf)
             break
     # d f_e / d logit 2nu at fixed E: nu = sigmoid(q) / 2, mu = E / (2 (1 + nu)), lambda = E nu / ((1 + nu)(1 - 2 nu))
     dnu = nu * (1 - 2 * nu)
@@ -301,7 +323,7 @@ def solve_frame(body, e, fr, spec: Spec, active, u0=None, red=None, tol=1e-10, m
     if spec.model == "neo_hookean":
         return solve_frame_nh(body, e, fr, spec, active, u0, red, max_iter=max_iter)
     RfT = red.RfT
-    u = None
+    u, newton_lu = None, None
     if u0 is not None and a != 0.0:
         u = red.u_g + red.Rf @ (RfT @ np.asarray(u0, float).ravel())
     it = 0
@@ -317,7 +339,8 @@ def solve_frame(body, e, fr, spec: Spec, active, u0=None, red=None, tol=1e-10, m
                 break
         eps, q, mult, E, vE, vN, f = _state(mesh, E0, nu, a, u)
         T = _tangent(mesh, E, nu, a, mult, eps, vE)
-        lu = _lu(RfT @ T @ red.Rf, False)
+        newton_lu = newton_lu or _newton_factors(mesh, red, False)
+        lu = newton_lu(RfT @ T @ red.Rf)
         if it >= max_iter:
             break
         r = RfT @ f
@@ -334,7 +357,7 @@ def solve_frame(body, e, fr, spec: Spec, active, u0=None, red=None, tol=1e-10, m
         if step * t < tol:
             eps, q, mult, E, vE, vN, f = _state(mesh, E0, nu, a, u)
             T = _tangent(mesh, E, nu, a, mult, eps, vE)
-            lu = _lu(RfT @ T @ red.Rf, False)
+            lu = newton_lu(RfT @ T @ red.Rf)
             break
     force = nl.contact_force(f, fr, active) + spec.get("force_sensor_offset")
     return FrameSol(u.reshape(-1, 3), force, red, lu, T, vE, vN, q, mult, vE * (q / mult)[:, None], it)
