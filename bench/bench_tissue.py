@@ -115,7 +115,8 @@ def bench(div, fit=True, solve_kw=None):
         print(f"data-driven nonlinear static solve, RBF polynomial {polynomial!r}, min_resolution {mr:g}{tag}, cold (linear start, whole load) on the "
               f"{len(cold)} example frames: median {np.median(ms):.0f} ms, max {ms.max():.0f} ms incl. the linear start "
               f"(each frame's median over {REPEATS} passes; the first pass alone: median {first:.0f} ms); "
-              f"Newton iterations {[c[1].iterations for c in cold]}, converged {sum(c[1].extra['converged'] for c in cold)}"
+              f"Newton iterations (tangents) {[c[1].iterations for c in cold]}, Anderson start steps "
+              f"{[c[1].extra.get('start_steps', 0) for c in cold]}, converged {sum(c[1].extra['converged'] for c in cold)}"
               f"/{len(cold)}; |force - measured| / measured at the examples' own loads: median {np.median(ferr):.1%}, "
               f"max {ferr.max():.1%}")
         seq = poke_sequence(body, exps, model, E0, nu0, K0, solve_kw=solve_kw)

@@ -198,6 +198,7 @@ def test_chord_check_saves_the_confirming_factorization(pillow, monkeypatch):
     that step is already below tol: the same equilibrium to within tol, fewer factorizations."""
     body, exp = pillow
     model, _ = stiffening_model(body, exp)
+    monkeypatch.setattr(nl, "ANDERSON_STEPS", 0)        # Newton from the linear start itself
     runs = {}
     for chord in (True, False):
         if not chord:
@@ -215,6 +216,36 @@ def test_chord_check_saves_the_confirming_factorization(pillow, monkeypatch):
         assert np.isclose(a.force[0], b.force[0], rtol=2e-3)
     print("factorizations with / without the chord check:", [a.iterations for a in runs[True]],
           [b.iterations for b in runs[False]])
+
+
+def test_anderson_start_reaches_the_same_equilibrium_with_fewer_tangents(pillow, monkeypatch):
+    """The cold start's Anderson-accelerated fixed point on the linear start's factorization
+    (nonlinear._anderson_start) ends where Newton confirms convergence: the same equilibrium to
+    within tol as Newton from the linear start, with fewer tangents (each a factorization)."""
+    body, exp = pillow
+    model, _ = stiffening_model(body, exp)
+    runs, default = {}, nl.ANDERSON_STEPS
+    for steps in (default, 0):
+        monkeypatch.setattr(nl, "ANDERSON_STEPS", steps)
+        runs[steps] = []
+        for fr in exp.frames:
+            lsol = linear.forward(body, exp, fr, 2e4, 0.35, analysed=True)
+            out = nl.solve_data_driven(body, exp, fr, model, lsol.active, u0=lsol.u, linear=lsol, continuation=())
+            assert out.extra["converged"]
+            runs[steps].append(out)
+    fast, plain = runs[default], runs[0]
+    for a, b in zip(fast, plain):
+        assert a.extra["start_steps"] > 0 and b.extra["start_steps"] == 0
+        assert np.abs(a.u - b.u).max() <= 2e-3 * np.abs(b.u).max()
+        assert np.isclose(a.force[0], b.force[0], rtol=2e-3)
+        if a.extra["start_stalled"]:        # bounded: a short Newton from it, then the plain one
+            assert a.iterations <= b.iterations + nl.STALLED_NEWTON
+        else:                               # Newton only confirms: one tangent
+            assert a.iterations == 1 < b.iterations
+    assert not all(a.extra["start_stalled"] for a in fast)
+    print("factorizations with / without the Anderson start:", [a.iterations for a in fast],
+          [b.iterations for b in plain], "; its steps:", [a.extra["start_steps"] for a in fast],
+          "stalled:", [a.extra["start_stalled"] for a in fast])
 
 
 def test_the_analysed_linear_start_is_the_same_solve_with_one_analysis(pillow, monkeypatch):

@@ -7,7 +7,9 @@ from rest, so a state u is in equilibrium when K(p(eps(u))) u = F with p(eps) th
 interpolant; at the examples' own strains this reproduces them. It is solved by Newton with the
 exact (non-symmetric) tangent, which includes the RBF's strain derivatives, and a line search on
 the residual; where that and load bisection stall (the bare interpolant folds), by continuation
-from the constant-form interpolant of the same samples.
+from the constant-form interpolant of the same samples. From the linear start, Newton is preceded by an Anderson-accelerated
+fixed point on the linear start's own factorization, which usually leaves Newton one tangent to
+confirm convergence.
 """
 from __future__ import annotations
 
@@ -159,14 +161,75 @@ def _chord_step(mesh, model, red, u, y, r, solve, tol):
     return uc, sc, step_rel
 
 
-def _newton_increment(mesh, model, red, u, tol, max_iter, max_halvings, stats):
-    """Newton on one load level (the rows of `red`) from u, backtracking on the residual norm.
+ANDERSON_DEPTH = 5      # the start's Anderson mixing keeps this many past steps
+ANDERSON_STEPS = 30
+ANDERSON_STALL = 3      # ... and stops after this many steps without a lower residual
+ANDERSON_TOL = 0.3      # ... or once its step is below this fraction of the Newton tolerance
+STALLED_NEWTON = 2      # Newton iterations allowed after a stalled start before the plain start
+
+
+def _anderson_start(mesh, model, red, y, st, r, solve, tol, stats):
+    """The fixed point y = y - A0^-1 r(y) on the linear start's factorization A0 (K at the
+    small-strain parameters, already factored), accelerated by Anderson mixing (type II, the last
+    ANDERSON_DEPTH steps): each step costs one state and one back-substitution, against a
+    tangent's assembly and factorization. It brings a cold start near the solution, where Newton
+    then confirms convergence in one tangent; it stops when its step is below ANDERSON_TOL * tol of
+    the largest displacement (done), or stalls. Returns (y, u, state, r) of the lowest residual seen
+    and done."""
+    Rf, RfT = red.Rf, red.RfT
+    u = red.u_g + Rf @ y
+    best = (float(np.linalg.norm(r)), y, u, st, r)
+    g = -solve(r)
+    dY, dG = [], []
+    stall, done = 0, False
+    for _ in range(ANDERSON_STEPS):
+        if float(np.abs(Rf @ g).max()) <= ANDERSON_TOL * tol * max(float(np.abs(u).max()), 1e-12):
+            done = True
+            break
+        yn = y + g
+        if dG:
+            Gm, Ym = np.array(dG).T, np.array(dY).T
+            gamma = np.linalg.lstsq(Gm, g, rcond=None)[0]
+            yn = yn - (Ym + Gm) @ gamma
+        un = red.u_g + Rf @ yn
+        sn = DataDrivenState(mesh, model, un)
+        rn = RfT @ sn.f
+        gn = -solve(rn)
+        if not np.all(np.isfinite(gn)):
+            break
+        dY.append(yn - y)
+        dG.append(gn - g)
+        if len(dY) > ANDERSON_DEPTH:
+            dY.pop(0)
+            dG.pop(0)
+        y, u, st, r, g = yn, un, sn, rn, gn
+        stats["start_steps"] += 1
+        norm = float(np.linalg.norm(r))
+        if norm < best[0]:
+            best, stall = (norm, y, u, st, r), 0
+        else:
+            stall += 1
+            if stall >= ANDERSON_STALL:
+                break
+    return (*best[1:], done)
+
+
+def _newton_increment(mesh, model, red, u, tol, max_iter, max_halvings, stats, start_solve=None):
+    """Newton on one load level (the rows of `red`) from u, backtracking on the residual norm;
+    `start_solve`: the linear start's factorization on the same reduction, for `_anderson_start`.
     Returns (u, state, converged)."""
     Rf, RfT = red.Rf, red.RfT
     y = RfT @ u
     u = red.u_g + Rf @ y
     st = DataDrivenState(mesh, model, u)
     r = RfT @ st.f
+    if start_solve is not None and ANDERSON_STEPS > 0:
+        y, u, st, r, done = _anderson_start(mesh, model, red, y, st, r, start_solve, tol, stats)
+        if not done:
+            stats["start_stalled"] += 1
+            # it stalled, often beside a kink of the interpolant where Newton's line search crawls:
+            # a short Newton from there, else the caller's Newton from the linear start
+            max_iter = min(max_iter, STALLED_NEWTON)
     solve, step_rel = None, np.inf
     for _ in range(max_iter):
         # a chord step below tol needs the last step to have been near it (convergence is linear)
@@ -226,13 +289,20 @@ def _load_bisection(mesh, model, red_at, tol, max_iter, max_halvings, min_increm
     return u, st, lam >= 1.0
 
 
-def _solve_form(mesh, model, red_at, u0, n_steps, tol, max_iter, max_halvings, min_increment, budget, stats):
+def _solve_form(mesh, model, red_at, u0, n_steps, tol, max_iter, max_halvings, min_increment, budget, stats,
+                start_solve=None):
     """One interpolant's equilibrium: Newton on the whole load from u0 (when given), else or when it
     stalls the load bisection. Returns (u, state, converged); u is the full-load Newton's last
     iterate when neither converged (its residual only went down from u0)."""
     converged, u_full = False, None
     if u0 is not None:
-        u, st, converged = _newton_increment(mesh, model, red_at(1.0), u0, tol, max_iter, max_halvings, stats)
+        started = stats["start_steps"]
+        u, st, converged = _newton_increment(mesh, model, red_at(1.0), u0, tol, max_iter, max_halvings, stats,
+                                             start_solve)
+        if not converged and stats["start_steps"] > started:
+            # the accelerated start can end where Newton's line search stalls (a kink of the interpolant
+            # between it and the solution): Newton from u0 itself before the load bisection
+            u, st, converged = _newton_increment(mesh, model, red_at(1.0), u0, tol, max_iter, max_halvings, stats)
         u_full = u
     if not converged:
         dlam = 1.0 / max(1, n_steps if u0 is None else 2)
@@ -279,16 +349,21 @@ def solve_data_driven(body, exp, fr, model: rbf.RBFModel, active, n_steps=1, max
     Newton step of the model itself is below `tol` times the largest displacement; otherwise the
     first full-load Newton's last iterate (of the attempt from `u0`, else of the last increment
     tried) is returned with `converged` False. `linear`: the bc.LinearSolution of the same active
-    set (as `u0` usually is): the full load's Newton reuses its reduction."""
+    set (as `u0` usually is): the full load's Newton reuses its reduction, and with `u0` starts
+    from the Anderson-accelerated fixed point on its factorization (`_anderson_start`; a stalled
+    start gets STALLED_NEWTON iterations, then Newton from `u0` itself)."""
     mesh = body.mesh
     V = mesh.n_vertices
     stats = {"iterations": 0, "halvings": 0, "last_step_rel": 0.0, "cutbacks": 0, "continuation": False,
-             "chord_steps": 0}
+             "chord_steps": 0, "start_steps": 0, "start_stalled": 0}
     reds = {}
+    start_solve = None
     if linear is not None:
         red = linear.reduction
         red.RfT = red.Rf.T.tocsr()
         reds[1.0] = red
+        if u0 is not None:
+            start_solve = linear.lu.solve
 
     def red_at(lam):
         if lam not in reds:
@@ -299,7 +374,7 @@ def solve_data_driven(body, exp, fr, model: rbf.RBFModel, active, n_steps=1, max
 
     u0 = None if u0 is None else np.asarray(u0, float).ravel()
     args = (tol, max_iter, max_halvings, min_increment)
-    u, st, converged = _solve_form(mesh, model, red_at, u0, n_steps, *args, budget, stats)
+    u, st, converged = _solve_form(mesh, model, red_at, u0, n_steps, *args, budget, stats, start_solve)
     if not converged and len(continuation) and model.const is None and rbf.constant_form(model) is not None:
         last_step = stats["last_step_rel"]
         uc, stc, converged = _continuation(mesh, model, red_at, u0, n_steps, *args, stats, continuation, level_budget)
