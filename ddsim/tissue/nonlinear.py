@@ -164,7 +164,7 @@ def _chord_step(mesh, model, red, u, y, r, solve, tol):
 ANDERSON_DEPTH = 5      # the start's Anderson mixing keeps this many past steps
 ANDERSON_STEPS = 30
 ANDERSON_STALL = 3      # ... and stops after this many steps without a lower residual
-ANDERSON_TOL = 0.3      # ... or once its step is below this fraction of the Newton tolerance
+ANDERSON_TOL = 0.1      # ... or once its step is below this fraction of the Newton tolerance
 STALLED_NEWTON = 2      # Newton iterations allowed after a stalled start before the plain start
 
 
@@ -174,18 +174,17 @@ def _anderson_start(mesh, model, red, y, st, r, solve, tol, stats):
     ANDERSON_DEPTH steps): each step costs one state and one back-substitution, against a
     tangent's assembly and factorization. It brings a cold start near the solution, where Newton
     then confirms convergence in one tangent; it stops when its step is below ANDERSON_TOL * tol of
-    the largest displacement (done), or stalls. Returns (y, u, state, r) of the lowest residual seen
-    and done."""
+    the largest displacement (done: its last state), or stalls (the lowest residual seen). Returns
+    (y, u, state, r, done)."""
     Rf, RfT = red.Rf, red.RfT
     u = red.u_g + Rf @ y
     best = (float(np.linalg.norm(r)), y, u, st, r)
     g = -solve(r)
     dY, dG = [], []
-    stall, done = 0, False
+    stall = 0
     for _ in range(ANDERSON_STEPS):
         if float(np.abs(Rf @ g).max()) <= ANDERSON_TOL * tol * max(float(np.abs(u).max()), 1e-12):
-            done = True
-            break
+            return y, u, st, r, True
         yn = y + g
         if dG:
             Gm, Ym = np.array(dG).T, np.array(dY).T
@@ -211,7 +210,7 @@ def _anderson_start(mesh, model, red, y, st, r, solve, tol, stats):
             stall += 1
             if stall >= ANDERSON_STALL:
                 break
-    return (*best[1:], done)
+    return (*best[1:], False)
 
 
 def _newton_increment(mesh, model, red, u, tol, max_iter, max_halvings, stats, start_solve=None):
