@@ -162,6 +162,8 @@ def _chord_step(mesh, model, red, u, y, r, solve, tol):
 
 
 ANDERSON_DEPTH = 5      # the start's Anderson mixing keeps this many past steps
+ANDERSON_MIX = 0.5      # ... and takes this share of each chord step: the data-driven stiffness is
+                        # above K0's where it stiffens, so a full chord step overshoots there
 ANDERSON_STEPS = 30
 ANDERSON_STALL = 3      # ... and stops after this many steps without a lower residual
 ANDERSON_TOL = 0.1      # ... or once its step is below this fraction of the Newton tolerance
@@ -171,7 +173,7 @@ STALLED_NEWTON = 2      # Newton iterations allowed after a stalled start before
 def _anderson_start(mesh, model, red, y, st, r, solve, tol, stats):
     """The fixed point y = y - A0^-1 r(y) on the linear start's factorization A0 (K at the
     small-strain parameters, already factored), accelerated by Anderson mixing (type II, the last
-    ANDERSON_DEPTH steps): each step costs one state and one back-substitution, against a
+    ANDERSON_DEPTH steps, damped by ANDERSON_MIX): each step costs one state and one back-substitution, against a
     tangent's assembly and factorization. It brings a cold start near the solution, where Newton
     then confirms convergence in one tangent; it stops when its step is below ANDERSON_TOL * tol of
     the largest displacement (done: its last state), or stalls (the lowest residual seen). Returns
@@ -185,11 +187,11 @@ def _anderson_start(mesh, model, red, y, st, r, solve, tol, stats):
     for _ in range(ANDERSON_STEPS):
         if float(np.abs(Rf @ g).max()) <= ANDERSON_TOL * tol * max(float(np.abs(u).max()), 1e-12):
             return y, u, st, r, True
-        yn = y + g
+        yn = y + ANDERSON_MIX * g
         if dG:
             Gm, Ym = np.array(dG).T, np.array(dY).T
             gamma = np.linalg.lstsq(Gm, g, rcond=None)[0]
-            yn = yn - (Ym + Gm) @ gamma
+            yn = yn - (Ym + ANDERSON_MIX * Gm) @ gamma
         un = red.u_g + Rf @ yn
         sn = DataDrivenState(mesh, model, un)
         rn = RfT @ sn.f
