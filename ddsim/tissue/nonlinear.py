@@ -7,9 +7,9 @@ from rest, so a state u is in equilibrium when K(p(eps(u))) u = F with p(eps) th
 interpolant; at the examples' own strains this reproduces them. It is solved by Newton with the
 exact (non-symmetric) tangent, which includes the RBF's strain derivatives, and a line search on
 the residual; where that and load bisection stall (the bare interpolant folds), by continuation
-from the constant-form interpolant of the same samples. From the linear start, Newton is preceded by an Anderson-accelerated
-fixed point on the linear start's own factorization, which usually leaves Newton one tangent to
-confirm convergence.
+from the constant-form interpolant of the same samples. From the linear start, Newton is preceded
+by an Anderson-accelerated fixed point on the linear start's own factorization, which usually
+leaves Newton one tangent to confirm convergence.
 """
 from __future__ import annotations
 
@@ -173,11 +173,11 @@ STALLED_NEWTON = 2      # Newton iterations allowed after a stalled start before
 def _anderson_start(mesh, model, red, y, st, r, solve, tol, stats):
     """The fixed point y = y - A0^-1 r(y) on the linear start's factorization A0 (K at the
     small-strain parameters, already factored), accelerated by Anderson mixing (type II, the last
-    ANDERSON_DEPTH steps, damped by ANDERSON_MIX): each step costs one state and one back-substitution, against a
-    tangent's assembly and factorization. It brings a cold start near the solution, where Newton
-    then confirms convergence in one tangent; it stops when its step is below ANDERSON_TOL * tol of
-    the largest displacement (done: its last state), or stalls (the lowest residual seen). Returns
-    (y, u, state, r, done)."""
+    ANDERSON_DEPTH steps, damped by ANDERSON_MIX): each step costs one state and one
+    back-substitution, against a tangent's assembly and factorization. It brings a cold start near
+    the solution, where Newton then confirms convergence in one tangent; it stops when its step is
+    below ANDERSON_TOL * tol of the largest displacement (done: its last state), or stalls (the
+    lowest residual seen). Returns (y, u, state, r, done)."""
     Rf, RfT = red.Rf, red.RfT
     u = red.u_g + Rf @ y
     best = (float(np.linalg.norm(r)), y, u, st, r)
