@@ -91,9 +91,11 @@ def bench(div, fit=True, solve_kw=None):
     H = np.array([r.resolution[:n] for r in fits])
     print(f"effective log E parameters per example (model resolution): {np.round(H.sum(1), 1).tolist()}")
     mr_default = DEFAULTS["min_resolution"]
-    K0 = body.mesh.stiffness(E0, nu0)           # the linear start's K, once per model (stage.Simulator)
     for polynomial, mr in (("none", mr_default), ("none", 0.0), ("constant", mr_default)):
         model = models.build_rbf(strains, [r.q for r in fits], n, 2e-3, polynomial, H, mr, q_h)
+        # the linear start as stage.Simulator's: the model's own small-strain material, its K once per model
+        E0, nu0 = nl.start_parameters(model, n)
+        K0 = body.mesh.stiffness(E0, nu0)
         # every example frame, cold from the linear state (Newton, whole load), REPEATS times: each
         # frame's time is its median over the passes (this VM's speed drifts by up to 30 % within
         # a minute; a pass is the same computation, the first one also fills the model's caches)

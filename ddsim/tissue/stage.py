@@ -173,8 +173,7 @@ class Simulator:
             self.model = models.build_rbf(strains, qs, n, fld["merge_radius"], fld.get("polynomial", "none"),
                                           field.get("resolution"), float(fld.get("min_resolution", 0.0)),
                                           fld.get("reference_q"))
-            q0 = rbf.evaluate(self.model, np.zeros((n, 6)))
-            self.E, self.nu = lin.params(q0.T.ravel(), n)
+            self.E, self.nu = nl.start_parameters(self.model, n)
         else:
             raise ValueError(f"fit: unknown solid model {self.name!r}")
 
