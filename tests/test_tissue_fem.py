@@ -242,6 +242,25 @@ def test_rbf_constant_term_interpolates_between_two_samples_without_the_V():
         rbf.fit_rbf(eps, vals, polynomial="linear")
 
 
+def test_preconditioned_gmres_meets_its_tolerance_in_the_steps_units():
+    """nonlinear._gmres: the step with ||A0^-1 (r + T dy)|| <= rtol ||A0^-1 r||, exact at n
+    iterations, and None when max_iter cannot reach rtol."""
+    from ddsim.tissue import nonlinear as nl
+    rng = np.random.default_rng(3)
+    n = 40
+    T = np.eye(n) * 4 + rng.normal(0, 0.4, (n, n))                  # not symmetric
+    A0 = T + np.diag(rng.uniform(-1.5, 1.5, n))                     # a rough preconditioner
+    solve = lambda v: np.linalg.solve(A0, v)
+    r = rng.normal(size=n)
+    for rtol in (0.3, 0.1, 1e-3):
+        dy, it = nl._gmres(lambda v: T @ v, solve, r, rtol, n)
+        assert 1 <= it <= n
+        assert np.linalg.norm(solve(r + T @ dy)) <= rtol * np.linalg.norm(solve(r)) * (1 + 1e-9)
+    dy, it = nl._gmres(lambda v: T @ v, solve, r, 1e-12, n)
+    assert np.allclose(dy, -np.linalg.solve(T, r), rtol=1e-8, atol=1e-10)
+    assert nl._gmres(lambda v: T @ v, solve, r, 1e-12, 2) == (None, 2)
+
+
 @pytest.mark.parametrize("polynomial", rbf.POLYNOMIALS)
 def test_data_driven_tangent_matches_finite_differences(box, polynomial):
     """The Newton tangent of K(p(eps(u))) u includes the RBF's strain derivatives exactly."""

@@ -220,32 +220,43 @@ def test_chord_check_saves_the_confirming_factorization(pillow, monkeypatch):
 
 def test_anderson_start_reaches_the_same_equilibrium_with_fewer_tangents(pillow, monkeypatch):
     """The cold start's Anderson-accelerated fixed point on the linear start's factorization
-    (nonlinear._anderson_start) ends where Newton confirms convergence: the same equilibrium to
-    within tol as Newton from the linear start, with fewer tangents (each a factorization)."""
+    (nonlinear._anderson_start) ends where one Newton step confirms convergence: the same
+    equilibrium to within tol as Newton from the linear start, with fewer tangents (each a
+    factorization). That step is an inexact Newton step by GMRES on the same factorization
+    (nonlinear._krylov_step, no tangent at all) or, without it, a factored tangent's."""
     body, exp = pillow
     model, _ = stiffening_model(body, exp)
-    runs, default = {}, nl.ANDERSON_STEPS
-    for steps in (default, 0):
+    runs = {}
+    for name, steps, krylov in (("krylov", nl.ANDERSON_STEPS, nl.KRYLOV_ITER), ("tangent", nl.ANDERSON_STEPS, 0),
+                                ("plain", 0, nl.KRYLOV_ITER)):
         monkeypatch.setattr(nl, "ANDERSON_STEPS", steps)
-        runs[steps] = []
+        monkeypatch.setattr(nl, "KRYLOV_ITER", krylov)
+        runs[name] = []
         for fr in exp.frames:
             lsol = linear.forward(body, exp, fr, 2e4, 0.35, analysed=True)
             out = nl.solve_data_driven(body, exp, fr, model, lsol.active, u0=lsol.u, linear=lsol, continuation=())
             assert out.extra["converged"]
-            runs[steps].append(out)
-    fast, plain = runs[default], runs[0]
-    for a, b in zip(fast, plain):
-        assert a.extra["start_steps"] > 0 and b.extra["start_steps"] == 0
-        assert np.abs(a.u - b.u).max() <= 2e-3 * np.abs(b.u).max()
-        assert np.isclose(a.force[0], b.force[0], rtol=2e-3)
-        if a.extra["start_stalled"]:        # bounded: a short Newton from it, then the plain one
-            assert a.iterations <= b.iterations + nl.STALLED_NEWTON
-        else:                               # Newton only confirms: one tangent
-            assert a.iterations == 1 < b.iterations
-    assert not all(a.extra["start_stalled"] for a in fast)
-    print("factorizations with / without the Anderson start:", [a.iterations for a in fast],
-          [b.iterations for b in plain], "; its steps:", [a.extra["start_steps"] for a in fast],
-          "stalled:", [a.extra["start_stalled"] for a in fast])
+            runs[name].append(out)
+    plain = runs["plain"]
+    for name in ("krylov", "tangent"):
+        for a, b in zip(runs[name], plain):
+            assert a.extra["start_steps"] > 0 and b.extra["start_steps"] == 0 and b.extra["krylov_steps"] == 0
+            assert np.abs(a.u - b.u).max() <= 2e-3 * np.abs(b.u).max()
+            assert np.isclose(a.force[0], b.force[0], rtol=2e-3)
+            if a.extra["start_stalled"]:        # bounded: a short Newton from it, then the plain one
+                assert a.iterations <= b.iterations + nl.STALLED_NEWTON and a.extra["krylov_steps"] == 0
+            elif a.extra["krylov_steps"]:       # the inexact Newton step confirmed: no tangent
+                assert a.iterations == 0 and a.extra["krylov_iterations"] <= nl.KRYLOV_ITER
+            else:                               # a factored tangent confirmed
+                assert a.iterations == 1 < b.iterations
+        assert not all(a.extra["start_stalled"] for a in runs[name])
+    assert any(a.extra["krylov_steps"] for a in runs["krylov"])
+    assert not any(a.extra["krylov_steps"] for a in runs["tangent"])
+    print("factorizations with the Anderson start and the Krylov step / the tangent's / without either:",
+          *([a.iterations for a in runs[k]] for k in ("krylov", "tangent", "plain")),
+          "; GMRES iterations:", [a.extra["krylov_iterations"] for a in runs["krylov"]],
+          "; start steps:", [a.extra["start_steps"] for a in runs["krylov"]],
+          "stalled:", [a.extra["start_stalled"] for a in runs["krylov"]])
 
 
 def test_the_analysed_linear_start_is_the_same_solve_with_one_analysis(pillow, monkeypatch):

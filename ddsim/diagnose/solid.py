@@ -131,8 +131,7 @@ def _state(mesh, E0, nu, a, u):
     """Internal forces f = sum_e E_e(u) K^_e u_e of the secant law E_e = E0_e (1 + a q_e(u)) and
     the pieces of its tangent."""
     # the strain and both stiffness products in one batched matmul (einsum took a tenth of a diagnosis)
-    BKu = (nl._stacked_operators(mesh) @ mesh.element_vectors(u)[:, :, None])[:, :, 0]
-    eps, KGu, KHu = BKu[:, :6], BKu[:, 6:18], BKu[:, 18:]
+    eps, KGu, KHu = nl._strain_products(mesh, u)
     q = np.einsum("nk,k,nk->n", eps, VOIGT_W, eps)
     mult = 1.0 + a * q
     E = E0 * mult

@@ -65,6 +65,12 @@ def _stacked_operators(mesh):
     return S
 
 
+def _strain_products(mesh, u):
+    """(eps_e, K^G_e u_e, K^H_e u_e) per element, (n, 6), (n, 12), (n, 12): one batched matmul."""
+    BKu = (_stacked_operators(mesh) @ mesh.element_vectors(u)[:, :, None])[:, :, 0]
+    return BKu[:, :6], BKu[:, 6:18], BKu[:, 18:]
+
+
 class DataDrivenState:
     """The data-driven model at a displacement u: internal forces K(p(eps(u))) u (notes ch. 4: each
     element's linear material looked up at its current strain) and the exact tangent
@@ -75,16 +81,19 @@ class DataDrivenState:
         self.mesh, self.model, self.u = mesh, model, np.asarray(u, float).ravel()
         # f = sum_e K_e u_e element by element: the line search's trial states need f alone, so the
         # global K (and the RBF's strain gradient) wait until a tangent is asked for
-        BKu = (_stacked_operators(mesh) @ mesh.element_vectors(self.u)[:, :, None])[:, :, 0]
-        self.eps, self._KGu, self._KHu = BKu[:, :6], BKu[:, 6:18], BKu[:, 18:]
+        self.eps, self._KGu, self._KHu = _strain_products(mesh, self.u)
         self._dist = rbf.distances(model, self.eps)          # kept for the gradient if a tangent is asked for
         q = rbf.evaluate(model, self.eps, self._dist)                       # (n, 2)
         self.E, self.nu = params(q.T.ravel(), n)
         self._c = self.E / ((1 + self.nu) * (1 - 2 * self.nu))
-        self.f = np.bincount(mesh.dofs.ravel(), (self._c[:, None] * (self._KGu + self.nu[:, None] * self._KHu)).ravel(),
-                             minlength=3 * mesh.n_vertices)
+        self.f = self._forces(self._KGu, self._KHu)
         self._parts = None
         self._K = None
+
+    def _forces(self, KGw, KHw):
+        """sum_e K_e w_e at this state's parameters from K^G_e w_e and K^H_e w_e."""
+        return np.bincount(self.mesh.dofs.ravel(), (self._c[:, None] * (KGw + self.nu[:, None] * KHw)).ravel(),
+                           minlength=3 * self.mesh.n_vertices)
 
     @property
     def K(self):
@@ -109,7 +118,10 @@ class DataDrivenState:
         vE, vN, gE, gN = self._tangent_parts()
         we = np.asarray(w).reshape(-1)[mesh.dofs]
         extra = vE * np.einsum("nk,nk->n", gE, we)[:, None] + vN * np.einsum("nk,nk->n", gN, we)[:, None]
-        return self.K @ w + np.bincount(mesh.dofs.ravel(), extra.ravel(), minlength=3 * mesh.n_vertices)
+        # K w element by element unless K is assembled already: a few products (the Krylov step's) cost
+        # less than the assembly
+        Kw = self._K @ w if self._K is not None else self._forces(*_strain_products(mesh, w)[1:])
+        return Kw + np.bincount(mesh.dofs.ravel(), extra.ravel(), minlength=3 * mesh.n_vertices)
 
     def tangent_matrix(self):
         vE, vN, gE, gN = self._tangent_parts()
@@ -168,6 +180,8 @@ ANDERSON_STEPS = 30
 ANDERSON_STALL = 3      # ... and stops after this many steps without a lower residual
 ANDERSON_TOL = 0.1      # ... or once its step is below this fraction of the Newton tolerance
 STALLED_NEWTON = 2      # Newton iterations allowed after a stalled start before the plain start
+KRYLOV_ITER = 10        # GMRES iterations allowed for the inexact Newton step after a converged start
+KRYLOV_FORCING = 0.1    # ... whose linearized residual must fall to this share of the residual
 
 
 def _anderson_start(mesh, model, red, y, st, r, solve, tol, stats):
@@ -215,6 +229,57 @@ def _anderson_start(mesh, model, red, y, st, r, solve, tol, stats):
     return (*best[1:], False)
 
 
+def _gmres(apply, solve, r, rtol, max_iter):
+    """dy with ||A0^-1 (r + T dy)|| <= rtol ||A0^-1 r|| by GMRES on the left-preconditioned system
+    A0^-1 T dy = -A0^-1 r (Saad and Schultz 1986), T = `apply`, A0^-1 = `solve`: the residual in
+    displacement (the step's own units), where scipy's gmres tests forces. Returns (dy, iterations)
+    or (None, iterations) when max_iter did not reach rtol."""
+    b = -solve(r)
+    beta = float(np.linalg.norm(b))
+    if beta == 0.0:
+        return np.zeros_like(r), 0
+    V = [b / beta]
+    H = np.zeros((max_iter + 1, max_iter))
+    for k in range(max_iter):
+        w = solve(apply(V[k]))
+        for i, v in enumerate(V):            # modified Gram-Schmidt
+            H[i, k] = v @ w
+            w = w - H[i, k] * v
+        H[k + 1, k] = np.linalg.norm(w)
+        e1 = np.zeros(k + 2)
+        e1[0] = beta
+        z = np.linalg.lstsq(H[:k + 2, :k + 1], e1, rcond=None)[0]
+        res = float(np.linalg.norm(H[:k + 2, :k + 1] @ z - e1))
+        if res <= rtol * beta or H[k + 1, k] <= 1e-14 * beta:
+            return np.array(V[:k + 1]).T @ z, k + 1
+        V.append(w / H[k + 1, k])
+    return None, max_iter
+
+
+def _krylov_step(mesh, model, red, u, y, st, r, solve, tol, stats):
+    """The Newton step after a converged start as an inexact Newton step (Dembo, Eisenstat and
+    Steihaug 1982): `_gmres` on the matrix-free tangent, preconditioned by the start's
+    factorization A0, to KRYLOV_FORCING. Near the solution A0^-1 T is close to the identity, so a
+    few back-substitutions replace the tangent's assembly and factorization. The step is taken, as
+    Newton's, when it is below `tol` and lowers the residual. Returns (u, state) after it, or None
+    (Newton with the factored tangent decides)."""
+    Rf, RfT = red.Rf, red.RfT
+    dy, it = _gmres(lambda v: RfT @ st.tangent_apply(Rf @ v), solve, r, KRYLOV_FORCING, KRYLOV_ITER)
+    stats["krylov_iterations"] += it
+    if dy is None or not np.all(np.isfinite(dy)):
+        return None
+    step_rel = float(np.abs(Rf @ dy).max()) / max(float(np.abs(u).max()), 1e-12)
+    if step_rel > tol:
+        return None
+    un = red.u_g + Rf @ (y + dy)
+    sn = DataDrivenState(mesh, model, un)
+    if np.linalg.norm(RfT @ sn.f) > (1 - 1e-4) * np.linalg.norm(r):
+        return None
+    stats["last_step_rel"] = step_rel
+    stats["krylov_steps"] += 1
+    return un, sn
+
+
 def _newton_increment(mesh, model, red, u, tol, max_iter, max_halvings, stats, start_solve=None):
     """Newton on one load level (the rows of `red`) from u, backtracking on the residual norm;
     `start_solve`: the linear start's factorization on the same reduction, for `_anderson_start`.
@@ -226,6 +291,10 @@ def _newton_increment(mesh, model, red, u, tol, max_iter, max_halvings, stats, s
     r = RfT @ st.f
     if start_solve is not None and ANDERSON_STEPS > 0:
         y, u, st, r, done = _anderson_start(mesh, model, red, y, st, r, start_solve, tol, stats)
+        if done and KRYLOV_ITER > 0:
+            step = _krylov_step(mesh, model, red, u, y, st, r, start_solve, tol, stats)
+            if step is not None:
+                return step[0], step[1], True
         if not done:
             stats["start_stalled"] += 1
             # it stalled, often beside a kink of the interpolant where Newton's line search crawls:
@@ -333,6 +402,12 @@ def _continuation(mesh, model, red_at, u0, n_steps, tol, max_iter, max_halvings,
 CONTINUATION_LEVELS = tuple(np.linspace(0.0, 1.0, 11))
 
 
+def start_parameters(model: rbf.RBFModel, n):
+    """(E, nu) per element of the model at zero strain: the linear start's material (stage.Simulator),
+    whose factorization the Anderson start and the Krylov step reuse."""
+    return params(rbf.evaluate(model, np.zeros((n, 6))).T.ravel(), n)
+
+
 def solve_data_driven(body, exp, fr, model: rbf.RBFModel, active, n_steps=1, max_iter=25, tol=1e-3,
                       u0=None, max_halvings=6, min_increment=1 / 64, budget=200,
                       continuation=CONTINUATION_LEVELS, level_budget=60, linear=None):
@@ -356,7 +431,8 @@ def solve_data_driven(body, exp, fr, model: rbf.RBFModel, active, n_steps=1, max
     mesh = body.mesh
     V = mesh.n_vertices
     stats = {"iterations": 0, "halvings": 0, "last_step_rel": 0.0, "cutbacks": 0, "continuation": False,
-             "chord_steps": 0, "start_steps": 0, "start_stalled": 0}
+             "chord_steps": 0, "start_steps": 0, "start_stalled": 0,
+             "krylov_steps": 0, "krylov_iterations": 0}
     reds = {}
     start_solve = None
     if linear is not None:
