@@ -427,7 +427,9 @@ def solve_data_driven(body, exp, fr, model: rbf.RBFModel, active, n_steps=1, max
     tried) is returned with `converged` False. `linear`: the bc.LinearSolution of the same active
     set (as `u0` usually is): the full load's Newton reuses its reduction, and with `u0` starts
     from the Anderson-accelerated fixed point on its factorization (`_anderson_start`; a stalled
-    start gets STALLED_NEWTON iterations, then Newton from `u0` itself)."""
+    start gets STALLED_NEWTON iterations, then Newton from `u0` itself); a converged start's
+    confirming Newton step is the inexact one of `_krylov_step` on the same factorization, the
+    factored tangent's where that fails."""
     mesh = body.mesh
     V = mesh.n_vertices
     stats = {"iterations": 0, "halvings": 0, "last_step_rel": 0.0, "cutbacks": 0, "continuation": False,
