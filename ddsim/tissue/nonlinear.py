@@ -181,7 +181,7 @@ ANDERSON_STALL = 3      # ... and stops after this many steps without a lower re
 ANDERSON_TOL = 0.1      # ... or once its step is below this fraction of the Newton tolerance
 STALLED_NEWTON = 2      # Newton iterations allowed after a stalled start before the plain start
 KRYLOV_ITER = 10        # GMRES iterations allowed for the inexact Newton step after a converged start
-KRYLOV_FORCING = 0.1    # ... whose linearized residual must fall to this share of the residual
+KRYLOV_FORCING = 0.1    # ... whose preconditioned linearized residual must fall to this share
 
 
 def _anderson_start(mesh, model, red, y, st, r, solve, tol, stats):
@@ -259,8 +259,9 @@ def _gmres(apply, solve, r, rtol, max_iter):
 def _krylov_step(mesh, model, red, u, y, st, r, solve, tol, stats):
     """The Newton step after a converged start as an inexact Newton step (Dembo, Eisenstat and
     Steihaug 1982): `_gmres` on the matrix-free tangent, preconditioned by the start's
-    factorization A0, to KRYLOV_FORCING. Near the solution A0^-1 T is close to the identity, so a
-    few back-substitutions replace the tangent's assembly and factorization. The step is taken, as
+    factorization A0, to KRYLOV_FORCING. A0^-1 T is not the identity there (on the bench box the
+    Newton step is 2-4x the chord step A0^-1 r), but GMRES needs 2-4 tangent products and
+    back-substitutions, against the tangent's assembly and factorization. The step is taken, as
     Newton's, when it is below `tol` and lowers the residual. Returns (u, state) after it, or None
     (Newton with the factored tangent decides)."""
     Rf, RfT = red.Rf, red.RfT
