@@ -30,7 +30,7 @@ import numpy as np
 
 from ddsim.cloth import wang as W
 from ddsim.cloth.experiment import build_experiment, fitting_grid, mesh_seed
-from ddsim.fit import Problem, _frame_step, gauss_newton, optimize, scale_search, strain_range
+from ddsim.fit import Problem, _bounds, _frame_step, gauss_newton, optimize, scale_search, strain_range
 from ddsim.solve import SolveError
 
 PRIOR_SD = 0.7            # log: neighbouring entries differ by about a factor 2
@@ -38,6 +38,9 @@ RIDGE_SD = 3.0            # log: every entry within a factor 20 of the start (ma
 STABILITY_WEIGHT = 10.0   # residual per N/m of negative tangent eigenvalue
 MOMENT_WEIGHT = 100.0     # residual per unit of negative bending tangent, relative to the curve's mean
 DETERMINED_SD = 0.1       # log: an entry the data determine to about 10 %
+# the posterior's centre: the least-squares fit, its linearized posterior mean, or the fit refitted
+# under the posterior's noise model (noise_model_refit, the default)
+CENTRES = ("noise_model", "fit", "linear")
 BENDING_TYPES = ("bend", "drape")   # Miguel's table-edge bend, Wang's drape
 PROBES = ("stretch_warp", "stretch_weft", "shear", "bend_warp", "bend_weft")
 
@@ -388,38 +391,52 @@ def probe_rows(curves, probe, strain, divisions=12, size=0.05, rel=1e-4):
 
 # --- posterior with the prior, identifiability ------------------------------------------------
 
-def gaussian_posterior(frames, n_exp, nq, force_rel, offset_sd, extra, sigma, at_step=False):
+def _tension_whitener(fr, force_rel, s2):
+    """X -> (s2 I + W W^T)^-1 X for test fr (W: its cords' responses to a force_rel error of their
+    tensions, marginalized), by Woodbury."""
+    Wf = fr["U"] * (force_rel * fr["T"])[None, :]
+    M = s2 * np.eye(Wf.shape[1]) + Wf.T @ Wf
+    return lambda X: (X - Wf @ np.linalg.solve(M, Wf.T @ X)) / s2
+
+
+def residual_sigma(frames, n_exp):
+    """Residual RMS (m) of each experiment's tests: the posterior's noise per experiment."""
+    return np.array([max(float(np.sqrt(np.mean(np.concatenate([fr["r"] for fr in frames if fr["exp"] == ei]) ** 2))),
+                         1e-7) for ei in range(n_exp)])
+
+
+def gaussian_posterior(frames, n_exp, nq, force_rel, offset_sd, extra, sigma, at_step=False, bias=None):
     """Linearized posterior N(mean, cov) over theta = (log entries + translations (nq), cord biases):
     the likelihood of ddsim.posterior (r_f + G_f d + U_f b, tension noise marginalized: covariance
     sigma_e^2 I + W_f W_f^T) times the prior and stability rows `extra` = (r, J) of the fit's
-    objective; the exact posterior of the linearized model (no sampling needed).
+    objective; the exact posterior of the linearized model (no sampling needed). `bias`: the cord
+    biases b the residuals are taken at (default 0; the step is from them).
 
     Model discrepancy: sigma_e is the residual RMS of experiment e (not the stated noise), and the
     covariance is the cluster-robust sandwich H^-1 (sum_f s_f s_f^T + P) H^-1 (clusters = tests, s_f the
     score of test f at the mean): the residual of a model that misses a deformation is correlated
     over a test's markers, which an i.i.d. error model counts as hundreds of independent
     observations. Returns a dict with mean step, cov (sandwich), cov_model (H^-1), F (data
-    information, q block) and the per-test scores. The sandwich's scores are taken at the fit, or at
-    the linearized posterior mean (`at_step`)."""
+    information, q block), the objective's value at the start (`cost`) and the per-test scores. The
+    sandwich's scores are taken at the start, or at the linearized posterior mean (`at_step`)."""
     re, Je = extra
     ncord = frames[0]["U"].shape[1] if frames else 0
     nb = ncord if offset_sd > 0 else 0
+    b0 = np.zeros(nb) if bias is None or not nb else np.asarray(bias, float)
     ntot = frames[0]["G"].shape[1] if frames else nq
     p = ntot + nb
     H = np.zeros((p, p))
     g = np.zeros(p)
+    cost = float(re @ re)
     Fs, ss = [], []
     for fr in frames:
-        s2 = sigma[fr["exp"]] ** 2
+        sinv = _tension_whitener(fr, force_rel, sigma[fr["exp"]] ** 2)
         Gx = np.hstack([fr["G"], fr["U"][:, :nb]])
-        Wf = fr["U"] * (force_rel * fr["T"])[None, :]
-        M = s2 * np.eye(Wf.shape[1]) + Wf.T @ Wf
-
-        def sinv(X):                                 # (sigma^2 I + W W^T)^-1 X by Woodbury
-            return (X - Wf @ np.linalg.solve(M, Wf.T @ X)) / s2
+        r = fr["r"] + fr["U"][:, :nb] @ b0
         SG = sinv(Gx)
         F = Gx.T @ SG
-        sc = SG.T @ fr["r"]
+        sc = SG.T @ r
+        cost += float(r @ sinv(r))
         Fs.append(F)
         ss.append(sc)
         H += F
@@ -431,6 +448,8 @@ def gaussian_posterior(frames, n_exp, nq, force_rel, offset_sd, extra, sigma, at
         P[nq:ntot, nq:ntot] = np.eye(ntot - nq) / 0.01 ** 2
     if nb:
         P[ntot:, ntot:] = np.eye(nb) / offset_sd ** 2
+        g[ntot:] += P[ntot:, ntot:] @ b0
+        cost += float(b0 @ P[ntot:, ntot:] @ b0)
     H += P
     Hi = np.linalg.inv(H)
     step = -Hi @ g
@@ -442,7 +461,108 @@ def gaussian_posterior(frames, n_exp, nq, force_rel, offset_sd, extra, sigma, at
     cov = Hi @ meat @ Hi
     cov = 0.5 * (cov + cov.T)
     Fq = sum(F[:nq, :nq] for F in Fs) if Fs else np.zeros((nq, nq))
-    return {"step": step, "cov": cov, "cov_model": Hi, "F": Fq, "P": P, "nb": nb, "ntot": ntot}
+    return {"step": step, "cov": cov, "cov_model": Hi, "F": Fq, "P": P, "nb": nb, "ntot": ntot, "cost": cost,
+            "bias": b0, "H": H, "g": g}
+
+
+def _model_minimum(post, p, q0, b0, ridge, lo, hi, iters=30):
+    """The minimum of the noise model's objective with its data part quadratic (post's Gauss-Newton
+    model at q0, biases b0) and the fit's prior and stability rows exact, plus ridge |dq|^2: the
+    stability penalty becomes active along a step, which the linearization does not see (denim's
+    full step raised those rows from 11 to 1e8). Gauss-Newton on rows that cost no simulation, with
+    backtracking. Returns (q1, b1)."""
+    nq, nb = len(q0), len(b0)
+    P, H, g = post["P"], post["H"], post["g"]
+    re0, Je0 = p.extra(q0, True)
+    Pb = P[nq:, nq:]
+    Hd = H - P                                          # the data's part of the model
+    gd = g.copy()
+    gd[:nq] -= Je0.T @ re0
+    gd[nq:] -= Pb @ b0
+
+    def value(x, re):
+        db = x[nq:]
+        return float(2 * gd @ x + x @ Hd @ x + re @ re + (b0 + db) @ Pb @ (b0 + db) + ridge * x[:nq] @ x[:nq])
+
+    x = np.zeros(nq + nb)
+    re, Je = re0, Je0
+    v = value(x, re)
+    for _ in range(iters):
+        A = Hd.copy()
+        A[:nq, :nq] += Je.T @ Je + ridge * np.eye(nq)
+        A[nq:, nq:] += Pb
+        rhs = gd + Hd @ x
+        rhs[:nq] += Je.T @ re + ridge * x[:nq]
+        rhs[nq:] += Pb @ (b0 + x[nq:])
+        d = -np.linalg.solve(A, rhs)
+        t, moved = 1.0, False
+        while t > 1e-3:
+            xn = x + t * d
+            xn[:nq] = np.clip(q0 + xn[:nq], lo, hi) - q0
+            ren, Jen = p.extra(q0 + xn[:nq], True)
+            vn = value(xn, ren)
+            if vn < v:
+                moved = np.abs(xn - x).max() > 1e-6
+                x, re, Je, v = xn, ren, Jen, vn
+                break
+            t *= 0.5
+        if not moved:
+            break
+    return q0 + x[:nq], b0 + x[nq:]
+
+
+def noise_model_refit(p, frames, noise, max_steps=3, tol_sd=0.25):
+    """The centre under the posterior's own noise model: Levenberg-Marquardt on gaussian_posterior's
+    objective (tension noise marginalized per test, cord biases, the residual RMS per experiment as
+    found at the least-squares fit, the same prior rows) from the fit, which takes each weight's
+    tension as exact. Each step is checked on the next linearization (the exact objective there) and
+    the last accepted linearization is returned for the posterior; a step is the minimum of that
+    objective with the data's part linearized and the prior and stability rows exact
+    (_model_minimum). A rejected step is retried with a ridge lam on the entries, first
+    1 / DETERMINED_SD^2 (entries the data do not determine barely move), then 100x that.
+    The two objectives differ most on the high-strain row, which the heaviest weights determine
+    (ivory-rib-knit: C_vv (0.18, 0 deg) -26 % at the fit, -1 % here; docs/cloth.md).
+    Only for a stage with cords and no translation columns (its biaxial tests); stops when the step
+    is below `tol_sd` model sds in every entry. Returns (frames, b, history)."""
+    from ddsim.posterior import linearize
+    nq = len(p.pack())
+    if not frames or not frames[0]["U"].shape[1] or frames[0]["G"].shape[1] != nq:
+        return frames, None, []
+    sig = residual_sigma(frames, len(p.experiments))
+    args = (len(p.experiments), nq, noise["force_rel"], noise["force_offset_N"])
+    post = gaussian_posterior(frames, *args, p.extra(p.pack(), True), sig)
+    b, hist = post["bias"], []
+    lo, hi = _bounds(p, p.pack(), np.log(20.0))
+    ridges = (0.0, DETERMINED_SD ** -2, 100.0 * DETERMINED_SD ** -2)
+    k = 0                                              # the ridge to start from: the last one accepted
+    for _ in range(max_steps):
+        sd = np.sqrt(np.diag(post["cov_model"])[:nq])
+        q0, snap, done = p.pack(), p.snapshot(), False
+        for k in range(k, len(ridges)):
+            q1, b1 = _model_minimum(post, p, q0, b, ridges[k], lo, hi)
+            move = float(np.max(np.abs(q1 - q0) / sd))
+            if move < tol_sd:
+                return frames, b, hist
+            p.values = p.unpack(q1)
+            try:
+                f1, _, _ = linearize(p)
+            except SolveError as err:
+                f1 = None
+                log(f"  noise-model step, ridge {ridges[k]:g}: does not simulate ({err})")
+            if f1 is not None:
+                p1 = gaussian_posterior(f1, *args, p.extra(q1, True), sig, bias=b1)
+                log(f"  noise-model step, ridge {ridges[k]:g} (up to {np.abs(q1 - q0).max():.3f} in log, "
+                    f"{move:.1f} sd): objective {post['cost']:.6g} -> {p1['cost']:.6g}")
+                if p1["cost"] < post["cost"]:
+                    hist.append({"cost_before": post["cost"], "cost_after": p1["cost"], "ridge": ridges[k],
+                                 "max_step_log": float(np.abs(q1 - q0).max()), "max_step_sd": move})
+                    frames, post, b, done = f1, p1, b1, True
+                    break
+            p.values = p.unpack(q0)
+            p.restore(snap)
+        if not done:
+            break
+    return frames, b, hist
 
 
 def identifiability(post, nq, labels, q_mean):
@@ -472,17 +592,18 @@ def identifiability(post, nq, labels, q_mean):
     return entries, dirs
 
 
-def discretization_shift(p, bundles, cfg, divisions, factor=1.5, threads=1):
+def discretization_shift(p, bundles, cfg, divisions, factor=1.5, threads=1, base=None):
     """The shift (log entries) of the fit from refining the fitting grid: one Gauss-Newton step of
     the same objective on a grid `factor` times finer, from the fit, extrapolated as the O(h^2) error
     of linear triangles (Richardson: shift / (1 - factor^-2)). A bias common to every test, which
     neither the residual RMS nor the per-test sandwich sees; the posterior adds it as a systematic
-    term (its outer product) to the covariance. A jittered drape is refined on another realization."""
-    return _shift(p, bundles, cfg, {k: int(round(factor * d)) for k, d in divisions.items()}, 1, threads) \
+    term (its outer product) to the covariance. A jittered drape is refined on another realization.
+    `base`: (J^T J, J^T r) on the fitting grid, where the centre is not the objective's minimum."""
+    return _shift(p, bundles, cfg, {k: int(round(factor * d)) for k, d in divisions.items()}, 1, threads, base) \
         / (1.0 - factor ** -2)
 
 
-def realization_spread(p, bundles, cfg, divisions, draws=2, threads=1):
+def realization_spread(p, bundles, cfg, divisions, draws=2, threads=1, base=None):
     """Covariance (log entries) of the fit over the jittered drape meshes: one Gauss-Newton step from
     the fit on each of `draws` other realizations at the same divisions gives d_k = q_k - q, whose
     mean outer product is twice the covariance of a fit's mesh error (two independent meshes).
@@ -492,12 +613,14 @@ def realization_spread(p, bundles, cfg, divisions, draws=2, threads=1):
     by_name = {b.experiment["name"]: b for b in bundles}
     if not any(drape_jitter(meta, by_name[e.name]) is not None for e in p.experiments):
         return None, []
-    d = [_shift(p, bundles, cfg, divisions, 1 + k, threads) for k in range(1, draws + 1)]
+    d = [_shift(p, bundles, cfg, divisions, 1 + k, threads, base) for k in range(1, draws + 1)]
     return sum(np.outer(x, x) for x in d) / (2.0 * len(d)), d
 
 
-def _shift(p, bundles, cfg, divisions, realization, threads):
-    """One Gauss-Newton step from the fit of the stage's objective on other fitting meshes."""
+def _shift(p, bundles, cfg, divisions, realization, threads, base=None):
+    """One Gauss-Newton step from the fit of the stage's objective on other fitting meshes; with
+    `base` = (J^T J, J^T r) of the fitting meshes at the same point, where the objective is not at
+    its minimum, the step's change from refinement: -(J^T J)^-1 (g_other - g)."""
     from ddsim.fit import _frame_step
     by_name = {b.experiment["name"]: b for b in bundles}
     curves, values = dict(p.curves), dict(p.values)
@@ -512,8 +635,11 @@ def _shift(p, bundles, cfg, divisions, realization, threads):
         r, J = pf.evaluate(p.pack(), True)
     finally:
         pf.close()
-    A = J.T @ J
-    return -np.linalg.solve(A + 1e-12 * np.trace(A) / len(A) * np.eye(len(A)), J.T @ r)
+    # away from the objective's minimum: the change of its gradient through the fitting grid's
+    # Gauss-Newton matrix (two steps, each on its own matrix, differ by noise along the directions
+    # the data barely determine, which reached determined entries by correlation)
+    A, g = (J.T @ J, 0.0) if base is None else base
+    return -np.linalg.solve(A + 1e-12 * np.trace(A) / len(A) * np.eye(len(A)), J.T @ r - g)
 
 
 def run(bundle_paths, model_name, cfg, out, posterior_out, plots_dir, threads=1):
@@ -551,21 +677,47 @@ def _posterior_and_write(result, exps, cache, problems, fitb, cfg, out, posterio
         log(f"linearizing the {stage} stage ({sum(e.n_frames for e in p.experiments)} tests)")
         frames, cords, shifted = linearize(p)
         nq = len(p.pack())
-        q0 = p.pack()
         sel = p.experiments
-        sig = np.array([max(float(np.sqrt(np.mean(np.concatenate([fr["r"] for fr in frames if fr["exp"] == ei]) ** 2))), 1e-7)
-                        for ei in range(len(sel))])
+        centre = pc.get("centre", "noise_model")
+        if centre not in CENTRES:
+            raise ValueError(f"fit.posterior.centre: {centre!r} is not one of {', '.join(CENTRES)}")
+        bias_b, refit, base = None, [], None
+        if centre == "noise_model":
+            q_ls = p.pack()
+            frames, bias_b, refit = noise_model_refit(p, frames, noise)
+            if refit:
+                values = dict(p.values)
+                moved = np.abs(p.pack() - q_ls)
+                log(f"  {stage}: refitted under the noise model in {len(refit)} step(s): objective "
+                    f"{refit[0]['cost_before']:.6g} -> {refit[-1]['cost_after']:.6g}, entries moved by up to "
+                    f"{moved.max():.3f} (log)")
+                # the grid and mesh terms below are Gauss-Newton steps of the fit's objective, which is
+                # no longer stationary here: they are taken from its gradient on this grid
+                if pc.get("discretization_check", True):
+                    r_c, J_c = p.evaluate(p.pack(), True)
+                    base = (J_c.T @ J_c, J_c.T @ r_c)
+                next(x for x in result["stages"] if x["stage"] == stage)["noise_model_refit"] = {
+                    "steps": refit, "max_move_log": float(moved.max())}
+        q0 = p.pack()
+        sig = residual_sigma(frames, len(sel))
         for e, sg in zip(sel, sig):
             ratios[e.name] = float(sg / max(e.noise.get("position_m", 0.0), 1e-12))
-        linear = pc.get("centre", "fit") == "linear"
+        linear = centre == "linear"
         post = gaussian_posterior(frames, len(sel), nq, noise["force_rel"], noise["force_offset_N"],
-                                  p.extra(q0, True), sig, at_step=linear)
+                                  p.extra(q0, True), sig, at_step=linear, bias=bias_b)
+        if refit:
+            # the centre's dependence on the noise model, a systematic term as the grid's: the two
+            # estimates of a well-specified model differ by about the sd; model error that the
+            # weighting moves (camel-ponte-roma: C_uu (0.18, 45 deg) by 4 sd) is uncertainty too
+            shift = q0 - q_ls
+            post["cov"][:nq, :nq] += np.outer(shift, shift)
+            post["noise_model_log"] = shift
         skipped = None
         if pc.get("discretization_check", True):
             divs = {e.name: grid_divisions(e.type, result["divisions"], result["meta"]["bend_divisions"])
                     for e in sel}
             try:
-                bias = discretization_shift(p, fitb, cfg, divs, threads=threads)
+                bias = discretization_shift(p, fitb, cfg, divs, threads=threads, base=base)
             except SolveError as err:
                 # the check is a refinement of the posterior; the fit stands without it
                 bias, skipped = None, f"skipped: the refined grid does not simulate ({err})"
@@ -575,7 +727,8 @@ def _posterior_and_write(result, exps, cache, problems, fitb, cfg, out, posterio
                 post["discretization_log"] = bias
                 log(f"  {stage}: grid refinement shifts the entries by up to {np.abs(bias).max():.3f} (log, extrapolated)")
             try:
-                spread, _ = realization_spread(p, fitb, cfg, divs, int(pc.get("mesh_draws", 2)), threads=threads)
+                spread, _ = realization_spread(p, fitb, cfg, divs, int(pc.get("mesh_draws", 2)), threads=threads,
+                                               base=base)
             except SolveError as err:
                 spread = None
                 log(f"  {stage}: mesh realization check skipped: another drape mesh does not simulate ({err})")
@@ -586,15 +739,15 @@ def _posterior_and_write(result, exps, cache, problems, fitb, cfg, out, posterio
                     f"{post['mesh_sd_log'].max():.3f} (log, sd)")
         step = post["step"]
         big = float(np.abs(step[:nq]).max())
-        # Centre: the fit (default), a converged minimum of the penalized least squares. The linearized
-        # posterior's own mean differs from it by one Gauss-Newton step of the posterior's objective
-        # (tension noise weighting, cord biases): on the full protocol up to 0.65 in log for entries
-        # with sd 0.1-0.3, too far for the linearization, and it moved determined entries away from
-        # the truth (C_vv(0.18, 45 deg) of denim -4 % -> -16 %). The step is reported (in sd units).
+        # Centre (posterior.centre): by default the fit refitted under this posterior's noise model
+        # (above). The least-squares fit ("fit") takes the weights' tensions as exact, and the
+        # linearized posterior's mean is one Gauss-Newton step of the noise model's objective from it
+        # ("linear"): on the full protocol up to 0.3 in log on determined entries, and measured to move
+        # them to the truth on the five tables (docs/cloth.md). The step left is reported (in sd units).
         nsd = float(np.max(np.abs(step[:nq]) / np.sqrt(np.diag(post["cov"])[:nq])))
         if nsd > 2:
             log(f"  {stage}: the linearized posterior mean is {big:.2f} (log), {nsd:.1f} sd, from the fit")
-        theta = np.concatenate([q0, np.zeros(post["ntot"] - nq), np.zeros(post["nb"])])
+        theta = np.concatenate([q0, np.zeros(post["ntot"] - nq), post["bias"]])
         if linear:
             theta = theta + step
         L = np.linalg.cholesky(post["cov"] + 1e-14 * np.eye(len(theta)))
@@ -610,13 +763,15 @@ def _posterior_and_write(result, exps, cache, problems, fitb, cfg, out, posterio
                 ent[lab]["discretization_log"] = float(post["discretization_log"][i])
             if "mesh_sd_log" in post:
                 ent[lab]["mesh_sd_log"] = float(post["mesh_sd_log"][i])
+            if "noise_model_log" in post:
+                ent[lab]["noise_model_log"] = float(post["noise_model_log"][i])
         nd = sum(e["determined"] for e in ent.values())
         infl = np.median([e["inflation"] for e in ent.values()])
         log(f"  {stage}: {nd} of {nq} entries determined to {DETERMINED_SD:.0%} (residual / noise "
             f"{', '.join(f'{r:.2f}' for r in sig / max(noise['position_m'], 1e-12))}; sandwich inflation {infl:.2f}, "
             f"mean step {big:.3f})")
         ident[stage] = {"entries": ent, "fisher_directions": dirs, "determined": nd, "of": nq,
-                        "posterior_step_log": big, "posterior_step_sd": nsd, "centre": "linear" if linear else "fit",
+                        "posterior_step_log": big, "posterior_step_sd": nsd, "centre": centre,
                         "residual_sigma_m": {e.name: float(s) for e, s in zip(sel, sig)}}
         if skipped:
             ident[stage]["discretization_check"] = skipped
@@ -628,6 +783,7 @@ def _posterior_and_write(result, exps, cache, problems, fitb, cfg, out, posterio
         names += ([f"log_{lab}" for lab in labels] + [f"offset_{m}_{a}" for m in shifted for a in "xyz"]
                   + [f"log_sigma_{stage}_{e.name}" for e in sel]
                   + [f"bias_{sel[ei].name}_{k}_{c}" for ei, k, c in cords][:post["nb"]])
+    result["parameters"] = parameters(curves, values)      # refitted under the noise model, if it moved
     chain = np.hstack(chains) if chains else np.zeros((1, 1))
     logp = np.zeros(len(chain))
     if not names:

@@ -123,8 +123,9 @@ def test_noisy_wang_protocol_fit_converges_to_the_noise_floor(wang_noisy):
     """The membrane fit converges (damped Gauss-Newton, not a wall-time stop) and reaches the markers
     to the noise (0.4 mm per coordinate: a 0.5 mm mean 2D error); the small-strain stretch row is
     determined. The coverage of the 90 % intervals is printed, not asserted (not robust yet): on this
-    case C_ss at eps = 0 comes out 5 % low with an interval of -10 % .. -0.4 % (a bias common to all
-    tests, which neither the per-test sandwich nor the grid-refinement term sees; docs/cloth.md)."""
+    case C_ss at eps = 0 came out 5 % low with an interval of -10 % .. -0.4 % at the least-squares
+    centre; since the refit under the noise model (session 28) it is -10 % inside -20 % .. +2 %, the
+    five determined entries all inside (docs/cloth.md)."""
     doc = wang_noisy
     table = json.loads((TABLE_DIR / "11oz-black-denim.json").read_text())
     curves, vals = W.from_arcsim(table)
@@ -209,6 +210,80 @@ def test_sandwich_covers_where_the_error_is_correlated_within_a_test():
     assert 0.72 <= cm <= 0.90 and 0.72 <= cs <= 0.90 and 0.85 < r < 1.15, (cm, cs, r)     # 0.81 = 0.9^2 (two entries)
     cm, cs, r = coverage(3.0)
     assert cm < 0.5 and 0.68 <= cs <= 0.92 and r > 2, (cm, cs, r)
+
+
+class _LinearWangProblem:
+    """A stand-in for a stage's WangProblem on a linear model r_f(q) = G_f q - y_f (two membrane
+    entries), for ddsim.wang_fit.noise_model_refit with ddsim.posterior.linearize patched."""
+
+    def __init__(self, Gs, ys, Us, Ts, q):
+        self.Gs, self.ys, self.Us, self.Ts, self.q = Gs, ys, Us, Ts, np.array(q, float)
+        self.experiments, self.free = [None], ("C_uu",)
+        self.curves = {"C_uu": type("Grid", (), {"n": len(q)})()}
+        self.values = self.unpack(self.q)
+
+    def pack(self):
+        return np.log(self.values["C_uu"])
+
+    def unpack(self, q):
+        return {"C_uu": np.exp(np.asarray(q, float))}
+
+    def snapshot(self):
+        return None
+
+    def restore(self, snap):
+        pass
+
+    def extra(self, q, jacobian):
+        return 1e-3 * (q - 0.0), 1e-3 * np.eye(len(q))         # a weak ridge, as the fit's prior rows
+
+    def frames(self):
+        q = self.pack()
+        return [{"exp": 0, "r": G @ q - y, "G": G, "U": U, "T": T} for G, y, U, T in zip(self.Gs, self.ys, self.Us, self.Ts)]
+
+
+def test_noise_model_refit_reaches_the_weighted_least_squares_and_beats_the_fit(monkeypatch):
+    """The weights' tension errors (1 %, marginalized per test) dominate the heavy tests' markers: the
+    least-squares fit, which takes the tensions as exact, scatters more about the truth than the
+    refit under the posterior's noise model, which on a linear model reaches the generalized least
+    squares in one checked step (the exact objective falls; the second step is below tolerance)."""
+    import ddsim.posterior
+    from ddsim.wang_fit import noise_model_refit, residual_sigma
+    rng = np.random.default_rng(8)
+    nq, F, n, sigma, rel = 2, 30, 20, 4e-4, 0.01
+    q_true = np.array([0.2, -0.1])
+    noise = {"force_rel": rel, "force_offset_N": 0.0}
+    err_ls, err_nm = [], []
+    for trial in range(40):
+        Gs, ys, Us, Ts = [], [], [], []
+        for f in range(F):
+            T = np.array([1.0 + 5.0 * (f % 3 == 0)])                     # every third test a heavy weight
+            G = 1e-3 * (rng.standard_normal((n, nq)) + 1.0)
+            U = 1e-2 * np.outer(rng.standard_normal(n) + 2.0, [1.0])      # marker response per N
+            d = rel * rng.standard_normal()                               # this test's tension error
+            ys.append(G @ q_true + U[:, 0] * T[0] * d + sigma * rng.standard_normal(n))
+            Gs.append(G), Us.append(U), Ts.append(T)
+        A, y = np.vstack(Gs + [1e-3 * np.eye(nq)]), np.concatenate(ys + [np.zeros(nq)])
+        q_ls = np.linalg.lstsq(A, y, rcond=None)[0]
+        p = _LinearWangProblem(Gs, ys, Us, Ts, np.exp(q_ls))
+        monkeypatch.setattr(ddsim.posterior, "linearize", lambda prob: (prob.frames(), [], []))
+        frames0 = p.frames()
+        sig = residual_sigma(frames0, 1)
+        frames, b, hist = noise_model_refit(p, frames0, noise)
+        q_nm = p.pack()
+        # the generalized least squares, in closed form, with the same per-experiment noise
+        H, g = 1e-6 * np.eye(nq), np.zeros(nq)
+        for G, yf, U, T in zip(Gs, ys, Us, Ts):
+            Sinv = np.linalg.inv(sig[0] ** 2 * np.eye(n) + np.outer(U[:, 0], U[:, 0]) * (rel * T[0]) ** 2)
+            H += G.T @ Sinv @ G
+            g += G.T @ Sinv @ yf
+        assert np.allclose(q_nm, np.linalg.solve(H, g), rtol=1e-6, atol=1e-9), trial
+        assert len(hist) == 1 and hist[0]["cost_after"] < hist[0]["cost_before"], hist
+        err_ls.append(np.sum((q_ls - q_true) ** 2))
+        err_nm.append(np.sum((q_nm - q_true) ** 2))
+    ratio = np.mean(err_nm) / np.mean(err_ls)
+    print(f"mean squared error of the entries: refit / least squares = {ratio:.2f}")
+    assert ratio < 0.7, ratio
 
 
 def test_moment_tangent_rows_are_the_bending_tangent_and_the_penalty_is_active_only_below_zero():
