@@ -11,7 +11,7 @@
    their 90 % intervals and how many are inside.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/bench_wang.py [--fabrics all|denim,ivory,...]
-        [--skip-cost] [--divisions 12] [--threads 2] [--out DIR] [--data-only]
+        [--skip-cost] [--divisions 12] [--threads 2] [--out DIR] [--data-only] [--centre noise_model]
 
 --threads: a stage's experiments simulated in that many worker processes (`ddsim fit --threads`,
 as make run's fit rule does with its 2 threads; the same bits as 1).
@@ -119,15 +119,16 @@ def held_out_error(doc, paths, divisions):
     return out
 
 
-def fabric(out, table, angle_scale, divisions, threads=2):
+def fabric(out, table, angle_scale, divisions, threads=2, centre="noise_model"):
     from ddsim.wang_fit import run
     t = time.perf_counter()
     paths = generate(out, table, angle_scale)
     tgen = time.perf_counter() - t
-    cfg = {"divisions": divisions, "frames_per_experiment": 0, "seed": 1}
+    cfg = {"divisions": divisions, "frames_per_experiment": 0, "seed": 1, "posterior": {"centre": centre}}
     t = time.perf_counter()
-    doc = run([paths[n] for n, _, _ in FIT], "wang", cfg, os.path.join(out, "wang.json"),
-              os.path.join(out, "wang.npz"), os.path.join(out, "plots"), threads=threads)
+    tag = "" if centre == "noise_model" else f"_{centre}"
+    doc = run([paths[n] for n, _, _ in FIT], "wang", cfg, os.path.join(out, f"wang{tag}.json"),
+              os.path.join(out, f"wang{tag}.npz"), os.path.join(out, f"plots{tag}"), threads=threads)
     total = time.perf_counter() - t
     held = held_out_error(doc, paths, divisions)
     truth = true_entries(table, angle_scale)
@@ -150,6 +151,11 @@ def report(res):
         for lv in s.get("levels", []):
             print(f"  {s['stage']:8s} {lv['entries']:2d} entries: cost {lv['cost']:.4g} ({lv['status']}, "
                   f"{lv['evaluations']} simulations, {lv['frames']} frames)")
+        nm = s.get("noise_model_refit")
+        if nm:
+            print(f"  {s['stage']:8s} refitted under the noise model: {len(nm['steps'])} step(s), objective "
+                  f"{nm['steps'][0]['cost_before']:.6g} -> {nm['steps'][-1]['cost_after']:.6g}, entries moved by "
+                  f"up to {nm['max_move_log']:.3f} (log)")
     pm = doc["posterior"]
     print(f"  residual / stated noise: " + ", ".join(f"{k} {v:.2f}" for k, v in pm.get("noise_ratio", {}).items()))
     for k, v in doc["errors"].items():
@@ -173,6 +179,7 @@ if __name__ == "__main__":
     ap.add_argument("--out", default=None, help="folder for the data and the fits (default: a temporary one)")
     ap.add_argument("--data-only", action="store_true")
     ap.add_argument("--threads", type=int, default=2, help="worker processes of the fit (default 2)")
+    ap.add_argument("--centre", default="noise_model", help="posterior.centre: noise_model (default), fit, linear")
     a = ap.parse_args()
     if not a.skip_cost and not a.data_only:
         per_element_cost()
@@ -188,7 +195,7 @@ if __name__ == "__main__":
             generate(d, f, FABRICS[f])
             print(f"{f}: data in {time.perf_counter() - t:.0f} s", flush=True)
             continue
-        res = fabric(d, f, FABRICS[f], a.divisions, a.threads)
+        res = fabric(d, f, FABRICS[f], a.divisions, a.threads, a.centre)
         report(res)
         results.append(res)
     if results:

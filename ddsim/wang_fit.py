@@ -13,8 +13,9 @@ Hessian, since the energy is linear in the entries - plus two kinds of extra res
 - stability: the membrane tangent is linear in the table (wang.stability), and the smallest
   eigenvalue over tension states up to `stability_strain` is kept >= 0 by a penalty, so that the fit
   never returns a table whose energy has no stable equilibria.
-The posterior is the Gaussian of the model linearized at the fit (`gaussian_posterior`: tension noise
-marginalized, cord biases, the same prior rows), with the residual RMS as noise and a per-test
+The posterior is the Gaussian of the model linearized at the fit refitted under that posterior's
+noise model (`noise_model_refit`; `gaussian_posterior`: tension noise marginalized, cord biases, the
+same prior rows), with the residual RMS as noise and a per-test
 cluster-robust sandwich covariance for model discrepancy; each entry's posterior width against its
 prior width says how much the data determined it, and the information's eigen-directions which
 combinations they determine.
@@ -635,9 +636,9 @@ def _shift(p, bundles, cfg, divisions, realization, threads, base=None):
         r, J = pf.evaluate(p.pack(), True)
     finally:
         pf.close()
-    # away from the objective's minimum: the change of its gradient through the fitting grid's
-    # Gauss-Newton matrix (two steps, each on its own matrix, differ by noise along the directions
-    # the data barely determine, which reached determined entries by correlation)
+    # away from the objective's minimum: the change of its gradient through one matrix, the fitting
+    # grid's (not two steps on their own matrices). Either depends on the point more than it should:
+    # camel's C_ss at eps 0 gets 0.066 (0.088 as two steps) at the refitted centre, 0.004 at the fit
     A, g = (J.T @ J, 0.0) if base is None else base
     return -np.linalg.solve(A + 1e-12 * np.trace(A) / len(A) * np.eye(len(A)), J.T @ r - g)
 
