@@ -604,7 +604,7 @@ def discretization_shift(p, bundles, cfg, divisions, factor=1.5, threads=1, base
         / (1.0 - factor ** -2)
 
 
-def realization_spread(p, bundles, cfg, divisions, draws=2, threads=1, base=None):
+def realization_spread(p, bundles, cfg, divisions, draws=2, threads=1):
     """Covariance (log entries) of the fit over the jittered drape meshes: one Gauss-Newton step from
     the fit on each of `draws` other realizations at the same divisions gives d_k = q_k - q, whose
     mean outer product is twice the covariance of a fit's mesh error (two independent meshes).
@@ -614,7 +614,7 @@ def realization_spread(p, bundles, cfg, divisions, draws=2, threads=1, base=None
     by_name = {b.experiment["name"]: b for b in bundles}
     if not any(drape_jitter(meta, by_name[e.name]) is not None for e in p.experiments):
         return None, []
-    d = [_shift(p, bundles, cfg, divisions, 1 + k, threads, base) for k in range(1, draws + 1)]
+    d = [_shift(p, bundles, cfg, divisions, 1 + k, threads) for k in range(1, draws + 1)]
     return sum(np.outer(x, x) for x in d) / (2.0 * len(d)), d
 
 
@@ -692,8 +692,8 @@ def _posterior_and_write(result, exps, cache, problems, fitb, cfg, out, posterio
                 log(f"  {stage}: refitted under the noise model in {len(refit)} step(s): objective "
                     f"{refit[0]['cost_before']:.6g} -> {refit[-1]['cost_after']:.6g}, entries moved by up to "
                     f"{moved.max():.3f} (log)")
-                # the grid and mesh terms below are Gauss-Newton steps of the fit's objective, which is
-                # no longer stationary here: they are taken from its gradient on this grid
+                # the grid term below is a Gauss-Newton step of the fit's objective, which is no
+                # longer stationary here: it is taken from the gradient change on this grid
                 if pc.get("discretization_check", True):
                     r_c, J_c = p.evaluate(p.pack(), True)
                     base = (J_c.T @ J_c, J_c.T @ r_c)
@@ -728,8 +728,8 @@ def _posterior_and_write(result, exps, cache, problems, fitb, cfg, out, posterio
                 post["discretization_log"] = bias
                 log(f"  {stage}: grid refinement shifts the entries by up to {np.abs(bias).max():.3f} (log, extrapolated)")
             try:
-                spread, _ = realization_spread(p, fitb, cfg, divs, int(pc.get("mesh_draws", 2)), threads=threads,
-                                               base=base)
+                # (a refitted stage has cords: biaxial tests, never a jittered drape, so no base here)
+                spread, _ = realization_spread(p, fitb, cfg, divs, int(pc.get("mesh_draws", 2)), threads=threads)
             except SolveError as err:
                 spread = None
                 log(f"  {stage}: mesh realization check skipped: another drape mesh does not simulate ({err})")
