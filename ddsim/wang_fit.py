@@ -471,7 +471,10 @@ def _model_minimum(post, p, q0, b0, ridge, lo, hi, iters=30):
     model at q0, biases b0) and the fit's prior and stability rows exact, plus ridge |dq|^2: the
     stability penalty becomes active along a step, which the linearization does not see (denim's
     full step raised those rows from 11 to 1e8). Gauss-Newton on rows that cost no simulation, with
-    backtracking. Returns (q1, b1)."""
+    backtracking, then Marquardt damping when that finds no decrease: a centre the penalty holds has
+    rows just above zero that the Gauss-Newton model omits and any step along it crosses (wang_noisy:
+    +0.7 at a thousandth of the step). Returns (q1, b1, stalled): stalled when the last iteration
+    found no decrease while the model's gradient was not negligible."""
     nq, nb = len(q0), len(b0)
     P, H, g = post["P"], post["H"], post["g"]
     re0, Je0 = p.extra(q0, True)
@@ -485,9 +488,16 @@ def _model_minimum(post, p, q0, b0, ridge, lo, hi, iters=30):
         db = x[nq:]
         return float(2 * gd @ x + x @ Hd @ x + re @ re + (b0 + db) @ Pb @ (b0 + db) + ridge * x[:nq] @ x[:nq])
 
+    def trial(x, d):
+        xn = x + d
+        xn[:nq] = np.clip(q0 + xn[:nq], lo, hi) - q0
+        ren, Jen = p.extra(q0 + xn[:nq], True)
+        return xn, ren, Jen, value(xn, ren)
+
     x = np.zeros(nq + nb)
     re, Je = re0, Je0
     v = value(x, re)
+    stalled = False
     for _ in range(iters):
         A = Hd.copy()
         A[:nq, :nq] += Je.T @ Je + ridge * np.eye(nq)
@@ -496,20 +506,21 @@ def _model_minimum(post, p, q0, b0, ridge, lo, hi, iters=30):
         rhs[:nq] += Je.T @ re + ridge * x[:nq]
         rhs[nq:] += Pb @ (b0 + x[nq:])
         d = -np.linalg.solve(A, rhs)
-        t, moved = 1.0, False
-        while t > 1e-3:
-            xn = x + t * d
-            xn[:nq] = np.clip(q0 + xn[:nq], lo, hi) - q0
-            ren, Jen = p.extra(q0 + xn[:nq], True)
-            vn = value(xn, ren)
+        tries = [t * d for t in 0.5 ** np.arange(4)]
+        D = np.maximum(np.diag(A), 1e-12 * np.abs(np.diag(A)).max())
+        tries += [-np.linalg.solve(A + mu * np.diag(D), rhs) for mu in 10.0 ** np.arange(-2, 9)]
+        moved = False
+        for dx in tries:
+            xn, ren, Jen, vn = trial(x, dx)
             if vn < v:
                 moved = np.abs(xn - x).max() > 1e-6
                 x, re, Je, v = xn, ren, Jen, vn
                 break
-            t *= 0.5
         if not moved:
+            # no decrease, or steps below 1e-6: a minimum unless the gradient says otherwise
+            stalled = bool(abs(float(rhs @ d)) > 1e-6 * max(abs(v), 1.0))
             break
-    return q0 + x[:nq], b0 + x[nq:]
+    return q0 + x[:nq], b0 + x[nq:], stalled
 
 
 def noise_model_refit(p, frames, noise, max_steps=3, tol_sd=0.25):
@@ -540,9 +551,11 @@ def noise_model_refit(p, frames, noise, max_steps=3, tol_sd=0.25):
         sd = np.sqrt(np.diag(post["cov_model"])[:nq])
         q0, snap, done = p.pack(), p.snapshot(), False
         for k in range(k, len(ridges)):
-            q1, b1 = _model_minimum(post, p, q0, b, ridges[k], lo, hi)
+            q1, b1, stalled = _model_minimum(post, p, q0, b, ridges[k], lo, hi)
             move = float(np.max(np.abs(q1 - q0) / sd))
             if move < tol_sd:
+                if stalled:
+                    log(f"  noise-model step, ridge {ridges[k]:g}: no decrease of the objective found (stalled)")
                 return frames, b, hist
             p.values = p.unpack(q1)
             try:
@@ -739,15 +752,27 @@ def _posterior_and_write(result, exps, cache, problems, fitb, cfg, out, posterio
                 log(f"  {stage}: the drape mesh's realization moves the entries by up to "
                     f"{post['mesh_sd_log'].max():.3f} (log, sd)")
         step = post["step"]
-        big = float(np.abs(step[:nq]).max())
+        sd_all = np.sqrt(np.diag(post["cov"])[:nq])
+        lin_big = float(np.abs(step[:nq]).max())
+        lin_nsd = float(np.max(np.abs(step[:nq]) / sd_all))
+        if bias_b is not None:
+            # the step left at a refitted centre is the one the refit takes (the prior and stability
+            # rows exact): the plain linear step can cross the stability penalty (denim: 2.8 sd)
+            q1, _, stalled = _model_minimum(post, p, q0, post["bias"], 0.0, *_bounds(p, q0, np.log(20.0)))
+            left = q1 - q0
+            if stalled:
+                log(f"  {stage}: the step left found no decrease of the noise model's objective (stalled)")
+        else:
+            left, stalled = step[:nq], False
+        big = float(np.abs(left).max())
         # Centre (posterior.centre): by default the fit refitted under this posterior's noise model
         # (above). The least-squares fit ("fit") takes the weights' tensions as exact, and the
         # linearized posterior's mean is one Gauss-Newton step of the noise model's objective from it
         # ("linear"): on the full protocol up to 0.3 in log on determined entries, and measured to move
         # them to the truth on the five tables (docs/cloth.md). The step left is reported (in sd units).
-        nsd = float(np.max(np.abs(step[:nq]) / np.sqrt(np.diag(post["cov"])[:nq])))
+        nsd = float(np.max(np.abs(left) / sd_all))
         if nsd > 2:
-            log(f"  {stage}: the linearized posterior mean is {big:.2f} (log), {nsd:.1f} sd, from the fit")
+            log(f"  {stage}: the noise model's minimum is {big:.2f} (log), {nsd:.1f} sd, from the centre")
         theta = np.concatenate([q0, np.zeros(post["ntot"] - nq), post["bias"]])
         if linear:
             theta = theta + step
@@ -773,6 +798,7 @@ def _posterior_and_write(result, exps, cache, problems, fitb, cfg, out, posterio
             f"mean step {big:.3f})")
         ident[stage] = {"entries": ent, "fisher_directions": dirs, "determined": nd, "of": nq,
                         "posterior_step_log": big, "posterior_step_sd": nsd, "centre": centre,
+                        "linear_step_log": lin_big, "linear_step_sd": lin_nsd, "step_left_stalled": stalled,
                         "residual_sigma_m": {e.name: float(s) for e, s in zip(sel, sig)}}
         if skipped:
             ident[stage]["discretization_check"] = skipped

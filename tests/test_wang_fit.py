@@ -147,6 +147,36 @@ def test_noisy_wang_protocol_fit_converges_to_the_noise_floor(wang_noisy):
     print(f"{inside} of {len(rows)} determined entries inside their 90 % intervals")
 
 
+def test_the_refits_step_crosses_a_penalty_that_holds_the_centre():
+    """A centre the stability penalty holds has rows just above zero that the Gauss-Newton model
+    omits, so every point along its step costs more (here already at a thousandth of it); the
+    refit's step then stalled at the centre and was taken for convergence (session 29). Marquardt
+    damping finds a decrease, the row enters the model, and the step reaches the minimum with the
+    penalty exact: the blocked entry at the penalty's edge, the free one at the data's value."""
+    from ddsim.wang_fit import _model_minimum
+    s = 100.0                                            # the penalty row: s max(0, q_0 - 1)
+
+    class P:
+        def extra(self, q, jacobian):
+            r = np.array([s * max(q[0] - 1.0, 0.0), 1e-3 * q[0], 1e-3 * q[1]])
+            J = np.array([[s * (q[0] > 1.0), 0.0], [1e-3, 0.0], [0.0, 1e-3]])
+            return r, J
+
+    a, Hd, q0 = np.array([2.0, 1.0]), np.array([[1.0, 0.3], [0.3, 1.0]]), np.array([1.0 - 1e-9, 0.0])
+    re, Je = P().extra(q0, True)
+    g = Hd @ (q0 - a) + Je.T @ re                        # the objective's half gradient, as gaussian_posterior's
+    post = {"P": Je.T @ Je, "H": Hd + Je.T @ Je, "g": g}
+    q1, _, stalled = _model_minimum(post, P(), q0, np.zeros(0), 0.0, np.full(2, -5.0), np.full(2, 5.0))
+    # the exact minimum: q_0 at the penalty's edge (+ the data's pull over s^2), q_1 given q_0
+    from scipy.optimize import minimize
+    obj = lambda q: (q - a) @ Hd @ (q - a) + np.sum(P().extra(q, False)[0] ** 2)   # noqa: E731
+    ref = minimize(obj, np.array([1.0, 1.0]), method="Nelder-Mead", options={"xatol": 1e-10, "fatol": 1e-14}).x
+    print(f"step {q1 - q0}, exact minimum {ref}, stalled {stalled}")
+    assert not stalled
+    assert np.abs(q1 - ref).max() < 1e-4, (q1, ref)
+    assert q1[1] > 0.9                                   # the free entry moved (it stalled at 0 before)
+
+
 def test_drapes_are_fitted_on_jittered_meshes_that_validation_rebuilds(wang_noisy, monkeypatch):
     """The drapes' fitting meshes are jittered (ddsim.wang_fit.drape_jitter), seeded from the fit's
     config; the validation stage rebuilds the same meshes from the fit json (the same seeds, so the
