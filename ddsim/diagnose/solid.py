@@ -686,9 +686,8 @@ def _frame_rows(ev, names):
 
 def heldout(data, spec, opts, choose=None):
     """Leave one poke out: the model refitted (LM from the full-data fit, a few iterations) on
-    the other pokes and simulated on the held-out one. `choose(train_names) -> [spec]` gives the
-    extension's starts for a fold (the heterogeneity's top balls by the training pokes' scores;
-    the lowest training cost is kept).
+    the other pokes and simulated on the held-out one. `choose(train_names) -> spec` picks the
+    extension's start for a fold (the heterogeneity ball from the training pokes' scores).
     Returns the per-frame records compare() takes: whitened SSE and its noise expectation (the
     number of rows), marker distances (m), force errors (N); beside them each frame's whitened
     residual (for noise_z)."""
@@ -697,10 +696,8 @@ def heldout(data, spec, opts, choose=None):
     frames, residuals, dist, force = [], [], {}, {}
     for k in names:
         train = [n for n in names if n != k]
-        starts = choose(train) if choose is not None else [spec]
-        # the fold repeats the full data's choice: every start fitted, the lowest training cost kept
-        fitted = min((lm_fit(data, s0, train, max_iter=int(opts["solid"]["cv_iter"])) for s0 in starts),
-                     key=lambda f: f[1])[0]
+        s0 = choose(train) if choose is not None else spec
+        fitted, _, _ = lm_fit(data, s0, train, max_iter=int(opts["solid"]["cv_iter"]))
         ev = evaluate(data, fitted, [k], jacobian=False)
         e = next(x for x in data.exps if x.name == k)
         for fr in e.frames:
@@ -730,17 +727,18 @@ def noise_z(before, after):
     return float(d / (2.0 * np.sqrt(s2 * dd))) if dd > 0 else 0.0
 
 
-def ball_chooser(data, spec, cols_ev, balls, top, cause="heterogeneity"):
-    """Per fold: the `top` balls of largest score on the training pokes' rows (the place is chosen
-    without the held-out poke), as the starts of the fold's heterogeneity fits, as on the full data
-    (the score is blind to the sign: make run's pillow held out over its inclusion chose a soft ball
-    elsewhere, k at its bound 0.2, where the next ball was the inclusion's)."""
+def ball_chooser(data, spec, cols_ev, balls, cause="heterogeneity"):
+    """Per fold: the ball of largest score on the training pokes' rows (the place is chosen
+    without the held-out poke), as the start of the fold's heterogeneity fit. (Fitting the
+    top_balls starts per fold and keeping the lowest training cost, as the full data does, was
+    measured and not kept: better on make run's pillow, worse on two finer worlds' inclusions;
+    docs/diagnose.md, session 29.)"""
     ev, J, cols = cols_ev
 
     def choose(train):
         sel = _frame_rows(ev, set(train))
-        lm = score(J, ev.r, cols[cause], sel)
-        return [extend(spec, cause, balls[k]) for k in np.argsort(-lm)[:top]]
+        k = int(np.argmax(score(J, ev.r, cols[cause], sel)))
+        return extend(spec, cause, balls[k])
     return choose
 
 
@@ -764,7 +762,7 @@ def test_candidate(data, spec, cost_cur, cur_cv, row, opts, cols_ev, balls, rng,
             if best is None or cost < best[1]:
                 best = (fitted, cost)
         fitted, cost = best
-        choose = ball_chooser(data, spec, cols_ev, balls, int(opts["solid"]["top_balls"]))
+        choose = ball_chooser(data, spec, cols_ev, balls)
     else:
         fitted, cost, _ = lm_fit(data, extend(spec, cause), max_iter=int(opts["solid"]["max_iter"]))
         choose = None
