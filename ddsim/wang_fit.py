@@ -474,7 +474,8 @@ def _model_minimum(post, p, q0, b0, ridge, lo, hi, iters=30):
     backtracking, then Marquardt damping when that finds no decrease: a centre the penalty holds has
     rows just above zero that the Gauss-Newton model omits and any step along it crosses (wang_noisy:
     +0.7 at a thousandth of the step). Returns (q1, b1, stalled): stalled when the last iteration
-    found no decrease while the model's gradient was not negligible."""
+    found no decrease while the model predicted one, which is also what a minimum on a penalty's
+    kink (a row at zero that every step enters) looks like: reported, not acted on."""
     nq, nb = len(q0), len(b0)
     P, H, g = post["P"], post["H"], post["g"]
     re0, Je0 = p.extra(q0, True)
