@@ -124,8 +124,10 @@ def test_noisy_wang_protocol_fit_converges_to_the_noise_floor(wang_noisy):
     to the noise (0.4 mm per coordinate: a 0.5 mm mean 2D error); the small-strain stretch row is
     determined. The coverage of the 90 % intervals is printed, not asserted (not robust yet): on this
     case C_ss at eps = 0 came out 5 % low with an interval of -10 % .. -0.4 % at the least-squares
-    centre; since the refit under the noise model (session 28) it is -10 % inside -20 % .. +2 %, the
-    five determined entries all inside (docs/cloth.md)."""
+    centre; with the refit under the noise model (session 28) it was -10 % inside -20 % .. +2 %, the
+    five determined entries all inside; since the refit no longer stalls (session 29: three steps
+    instead of one) it is -9.6 % with an interval of -18 % .. -0.3 %, just out, and 2 of the 3
+    determined membrane entries and the determined bending entry are inside (docs/cloth.md)."""
     doc = wang_noisy
     table = json.loads((TABLE_DIR / "11oz-black-denim.json").read_text())
     curves, vals = W.from_arcsim(table)
