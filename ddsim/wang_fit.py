@@ -507,11 +507,13 @@ def _model_minimum(post, p, q0, b0, ridge, lo, hi, iters=30):
         rhs[:nq] += Je.T @ re + ridge * x[:nq]
         rhs[nq:] += Pb @ (b0 + x[nq:])
         d = -np.linalg.solve(A, rhs)
-        tries = [t * d for t in 0.5 ** np.arange(4)]
-        D = np.maximum(np.diag(A), 1e-12 * np.abs(np.diag(A)).max())
-        tries += [-np.linalg.solve(A + mu * np.diag(D), rhs) for mu in 10.0 ** np.arange(-2, 9)]
+
+        def tries():
+            yield from (t * d for t in 0.5 ** np.arange(4))
+            D = np.diag(np.maximum(np.diag(A), 1e-12 * np.abs(np.diag(A)).max()))
+            yield from (-np.linalg.solve(A + mu * D, rhs) for mu in 10.0 ** np.arange(-2, 9))
         moved = False
-        for dx in tries:
+        for dx in tries():
             xn, ren, Jen, vn = trial(x, dx)
             if vn < v:
                 moved = np.abs(xn - x).max() > 1e-6
