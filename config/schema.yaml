@@ -166,6 +166,9 @@ $defs:
           max_iter: {type: integer, minimum: 1}
           cv_iter: {description: LM iterations of each leave-one-poke-out refit (from the full-data fit), type: integer, minimum: 1}
           top_balls: {description: balls of the largest scores fitted on all pokes, type: integer, minimum: 1}
+          followup_pokes: {description: "new pokes suggested for a localized cause the held-out test did not confirm (0 = none; docs/diagnose.md 'Follow-up pokes')", type: integer, minimum: 0}
+          followup_spacing_m: {description: the follow-up scan's site spacing and the least distance to an existing site, type: number, exclusiveMinimum: 0}
+          followup_min_bic_drop: {description: the in-sample BIC drop at which a rejected localized cause gets follow-up pokes, type: number}
           candidates: {type: array, items: {enum: [heterogeneity, strain_stiffening, force_sensor_offset]}}
   name:
     description: a specimen, experiment or model name (also a path component)

@@ -102,11 +102,19 @@ def test_hidden_cause_is_named_first(run, cause):
 
 def test_outputs_a_person_reads(run):
     tmp, _, docs = run
+    # the null's and the stiffening's heterogeneity fits gain BIC 27-29 and are rejected held out
+    assert any(d.get("followup") for d in docs.values()), {s: d["result"] for s, d in docs.items()}
     for s in docs:
         md = (tmp / "results" / s / "diagnosis.md").read_text()
         assert md.startswith(f"# Diagnosis: {s} (solid)")
         for png in ("diagnose_residual_map.png", "diagnose_force_depth.png"):
             assert os.path.getsize(tmp / "results" / s / "plots" / png) > 1000
+        fu = docs[s].get("followup")
+        if fu:      # an unconfirmed localized cause: its follow-up pokes, in the report and its plot
+            assert fu["cause"] == "heterogeneity" and "heterogeneity" not in docs[s]["result"]
+            assert fu["bic_before"] - fu["bic_after"] >= 10.0 and len(fu["pokes"]) == 3
+            assert f"## Follow-up pokes: {fu['cause']} not confirmed" in md and "followup_01: {probe_diameter_m:" in md
+            assert os.path.getsize(tmp / "results" / s / "plots" / "diagnose_followup.png") > 1000
 
 
 def test_effects_leave_effect_free_worlds_alone():
@@ -241,3 +249,45 @@ def test_stiffening_frame_solve_has_one_analysis_and_an_exact_jacobian(box_pokes
     assert np.abs(J - fd).max() <= 1e-4 * np.abs(fd).max()
     W, sel = solid.adjoint(body, exp, fr, sol, act)
     assert np.abs(W.T @ dF[:, 0] - J).max() <= 1e-8 * np.abs(J).max()
+
+
+def test_followup_pokes_go_where_the_ball_changes_the_measurements():
+    """ddsim.diagnose.design: on a box with one poke at its centre, the follow-up scan for a stiff
+    ball off to one side puts its first poke where the disc's footprint overlaps the ball's, finds
+    nothing to separate 40 mm away, keeps the next poke a grid site away, numbers them after the
+    follow-ups already taken, and finds no separation between a model and itself; the depth noise
+    only discounts a separation; a disc on one vertex is not suggested."""
+    from ddsim.diagnose import design, solid
+    from ddsim.io.bundle import Support
+    from ddsim.tissue import bc, fem, linear as lin, regions, scene
+    X, T = fem.box_mesh((0.09, 0.09, 0.03), (9, 9, 3), origin=(-0.045, -0.045, 0.0))
+    body = scene.body(X, T)
+    g = np.linspace(-0.04, 0.04, 7)
+    mr = np.array([[x, y, 0.03] for x in g for y in g])
+    base = bc.support_rows(X, [Support("plane", np.zeros(3), np.array([0, 0, 1.0]), mode="fixed")], 1e-6)
+    disc = bc.Disc(np.array([0.0, 0.0, 0.026]), np.array([0, 0, -1.0]), 0.01)
+    fr = scene.Frame(1, [disc], [disc.candidates(X, body.normals, body.boundary)], np.array([1.0]), mr.copy(),
+                     np.ones(len(mr), bool), 0.004)
+    exp = scene.Experiment("poke_01", "fit", "probe", [fr], scene.embed(body.mesh, mr), mr, base, 3e-4, 0.02, 0.01)
+    blocks = [{"name": "poke_01", "probe_diameter_m": 0.03, "site_m": [0.0, 0.0], "depths_m": [0.002, 0.004]},
+              {"name": "followup_01", "probe_diameter_m": 0.03, "site_m": [-0.03, -0.03], "depths_m": [0.002, 0.004]}]
+    P, _ = regions.quadrature(X, body.mesh.tets, 2)
+    centre = np.array([0.025, -0.02, 0.02])
+    ball = (centre, 0.012, regions.inside(P, centre, np.full(3, 0.012)).mean(1))
+    cur = solid.Spec(lin.q_of(2e4, 0.3, 1))
+    ext = cur.extend("heterogeneity", np.log(5.0), ball)
+    opts = {"followup_pokes": 2, "followup_spacing_m": 0.015}
+    out = design.followup(body, [exp], blocks, cur, ext, opts, 3e-4)
+    first, second = out["pokes"]
+    assert [first["name"], second["name"]] == ["followup_02", "followup_03"]
+    dist = {tuple(p["site_m"]): np.linalg.norm(np.asarray(p["site_m"]) - centre[:2]) for p in out["map"]}
+    assert dist[tuple(first["site_m"])] <= 0.012 + 0.015, first         # the disc's footprint over the ball's
+    assert np.linalg.norm(np.asarray(first["site_m"]) - second["site_m"]) >= 0.7 * 0.015 - 1e-9
+    assert first["separation"] > 25.0 and out["trials"] >= 16
+    top = max(p["separation"] for p in out["map"])
+    assert all(p["separation"] < 0.01 * top for p in out["map"] if dist[tuple(p["site_m"])] > 0.04)
+    fr1 = design.poke_frame(body, exp, first["site_m"], 0.015, 0.004)     # the depth noise only discounts
+    assert 0 < design.separation(body, exp, fr1, cur, ext, 3e-4) < design.separation(body, exp, fr1, cur, ext, 0.0)
+    assert np.allclose(fr1.discs[0].axis, [0, 0, -1]) and np.isclose(fr1.discs[0].tip[2], 0.026)
+    assert design.separation(body, exp, fr1, ext, ext, 3e-4) == 0.0
+    assert design.poke_frame(body, exp, first["site_m"], 0.002, 0.004) is None       # a disc on one vertex

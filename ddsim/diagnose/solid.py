@@ -49,7 +49,8 @@ Z_NAMES = {"paired": "paired over frames", "noise": "against the noise"}
 FEW_POKES = 9                       # fewer fitting pokes than a 3 x 3 grid: leave-one-poke-out is weak
 DEFAULTS = {"alpha": 1e-3, "min_gain": None, "z": 2.5, "max_findings": 2, "bootstrap": 400, "seed": 0,
             "solid": {"baseline": "linear", "scan_radius_m": [0.015, 0.025], "scan_spacing_m": 0.01, "max_iter": 12,
-                      "cv_iter": 3, "top_balls": 2, "depth_sigma_factor": 1.0, "candidates": list(CANDIDATES)}}
+                      "cv_iter": 3, "top_balls": 2, "depth_sigma_factor": 1.0, "candidates": list(CANDIDATES),
+                      "followup_pokes": 3, "followup_spacing_m": 0.015, "followup_min_bic_drop": 10.0}}
 BOUNDS = {"log_E": (0.0, np.log(1e9)), "logit_2nu": lin.Q_NU_BOUNDS, "log_k": (np.log(0.2), np.log(30.0)),
           "a": (0.0, 1e4), "b_N": (-5.0, 5.0)}
 PARAM = {"heterogeneity": "log_k", "strain_stiffening": "a", "force_sensor_offset": "b_N"}
@@ -785,6 +786,37 @@ def test_candidate(data, spec, cost_cur, cur_cv, row, opts, cols_ev, balls, rng,
     return (cmp["gain"] if ok else -np.inf, cause, fitted, cost, cv, row)
 
 
+def followup_pokes(data, fitb, exps, unconfirmed, done, opts):
+    """Where to poke next to decide a localized cause that was fitted and rejected: the in-sample
+    BIC favoured it by at least followup_min_bic_drop, the held-out test did not confirm it
+    (ddsim.diagnose.design). None when nothing is unconfirmed."""
+    from ddsim.diagnose import design
+    so = opts["solid"]
+    left = {c: v for c, v in unconfirmed.items() if c not in done
+            and v[2]["bic_before"] - v[2]["bic_after"] >= float(so["followup_min_bic_drop"])}
+    if not left or int(so["followup_pokes"]) <= 0:
+        return None
+    cause, (cur, ext, row) = max(left.items(), key=lambda kv: kv[1][2]["bic_before"] - kv[1][2]["bic_after"])
+    named = {e.name for e in exps}
+    blocks = [b.experiment for b in fitb if b.experiment.get("name") in named]
+    sigma_d = float(so["depth_sigma_factor"]) * exps[0].sigma_x
+    log(f"follow-up: {cause} unconfirmed (BIC {row['bic_before']:.1f} -> {row['bic_after']:.1f}, held-out gain "
+        f"{row['heldout']['gain']:.1%}): scanning poke sites")
+    # the ball alone on the current model: where its presence changes the measurements, not where the
+    # extension's refitted outside material does (that is what the stiffening, say, also changes)
+    ball = cur.extend(cause, ext.get(cause), ext.ball)
+    out = design.followup(data.body, exps, blocks, cur, ball, so, sigma_d)
+    out.update({"cause": cause, "extension": ext.to_json(), "bic_before": row["bic_before"],
+                "bic_after": row["bic_after"], "heldout_gain": row["heldout"]["gain"],
+                "heldout_z": row["heldout"]["z"], "min_gain": float(opts["min_gain"]),
+                "why": "the in-sample fit favours it but the held-out poke(s) did not confirm it: these pokes "
+                       "separate it from the current model the most (add them as fitting pokes and rerun)"})
+    log("follow-up pokes: " + ", ".join(f"{p['name']} at {[round(c * 1e3) for c in p['site_m']]} mm "
+                                        f"({p['probe_diameter_m'] * 1e3:.0f} mm disc, separation {p['separation']:.0f})"
+                                        for p in out["pokes"]) + f" ({out['trials']} trials, {out['seconds']:.1f} s CPU)")
+    return out
+
+
 def design_warnings(n_pokes):
     """What the poke design leaves weak: leave-one-poke-out on fewer than FEW_POKES pokes."""
     if n_pokes >= FEW_POKES:
@@ -823,13 +855,16 @@ def diagnose(bundles, cfg=None, tet_path=None):
     rng = np.random.default_rng(int(opts["seed"]))
     cur_cv = heldout(data, spec, opts)
     first_cv = cur_cv
-    findings, rounds, done = [], [], set()
+    findings, rounds, done, unconfirmed = [], [], set(), {}
     while len(findings) < int(opts["max_findings"]):
         rows, cols_ev = screen(data, spec, opts, done, balls)
         log("screen: " + ", ".join(f"{r['cause']} {r['statistic']:.1f} (p={r['p_value']:.2g})" for r in rows))
         rounds.append({"round": len(rounds) + 1, "candidates": rows, "alpha": float(opts["alpha"])})
         results = [test_candidate(data, spec, cost, cur_cv, r, opts, cols_ev, balls, rng, n_obs)
                    for r in rows if r["p_value"] < float(opts["alpha"])]
+        for x in results:        # the last rejected fit of a localized cause, with the model it extended
+            if x[1] in LOCALIZED and not np.isfinite(x[0]):
+                unconfirmed[x[1]] = (spec, x[2], x[5])
         good = sorted((x for x in results if np.isfinite(x[0])), key=lambda x: -x[0])
         if not good:
             break
@@ -838,6 +873,7 @@ def diagnose(bundles, cfg=None, tet_path=None):
         done.add(cause)
         spec, cost, cur_cv = fitted, cost_f, cv
     final_ev = evaluate(data, spec, jacobian=False)
+    follow = followup_pokes(data, fitb, exps, unconfirmed, done, opts)
     doc = {
         "specimen": fitb[0].specimen.get("name", ""), "kind": "solid",
         "baseline": {"model": model, "options": {"homogeneous": True, "linear": model == "linear"}, "covers": [],
@@ -851,6 +887,7 @@ def diagnose(bundles, cfg=None, tet_path=None):
         "result": "none" if not findings else [f["cause"] for f in findings],
         "rounds": rounds,
         "final_model": {"extends": [f["cause"] for f in findings], "parameters": spec.to_json()},
+        "followup": follow,
         "heldout_error_mm": {"baseline": _rms_all(first_cv["dist"]) * 1e3, "final": _rms_all(cur_cv["dist"]) * 1e3},
         "heldout_error_N": {"baseline": _rms_all(first_cv["force"]), "final": _rms_all(cur_cv["force"])},
         "seconds": time.process_time() - t_start, "seconds_are": "CPU (time.process_time)",
@@ -944,7 +981,45 @@ def plots(plots_dir, doc, ctx):
     fig.savefig(path, dpi=90)
     plt.close(fig)
     out.append(path)
+    if doc.get("followup"):
+        out.append(followup_plot(plots_dir, doc, data))
     return out
+
+
+def followup_plot(plots_dir, doc, data):
+    """diagnose_followup.png: the predicted separation of a new poke per site (top view), the
+    existing pokes, the suggested ones and the unconfirmed extension's ball."""
+    import os
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fu = doc["followup"]
+    fig, ax = plt.subplots(figsize=(5.4, 4.6))
+    m = np.array([p["site_m"] for p in fu["map"]]) * 1e3
+    sep = np.array([p["separation"] for p in fu["map"]])
+    sc = ax.scatter(m[:, 0], m[:, 1], c=np.sqrt(np.maximum(sep, 0)), cmap="magma", s=90, marker="s")
+    fig.colorbar(sc, ax=ax, label="predicted separation at the deepest depth (noise sd)")
+    for e in data.exps:
+        d = max(e.frames, key=lambda f: f.depth).discs[0]
+        ax.add_patch(plt.Circle((d.tip[0] * 1e3, d.tip[1] * 1e3), d.radius * 1e3, fill=False, color="0.6", lw=1.5))
+        ax.plot(d.tip[0] * 1e3, d.tip[1] * 1e3, "x", color="0.6")
+    for p in fu["pokes"]:
+        c = np.asarray(p["site_m"]) * 1e3
+        ax.add_patch(plt.Circle(c, p["probe_diameter_m"] * 500, fill=False, color="c", lw=2))
+        ax.annotate(p["name"].replace("followup_", "#"), c, color="c", fontsize=9, ha="center", va="center")
+    x = fu["extension"]
+    if "center_m" in x:
+        ax.add_patch(plt.Circle((x["center_m"][0] * 1e3, x["center_m"][1] * 1e3), x["radius_m"] * 1e3, fill=False,
+                                color="lime", ls="--"))
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("y (mm)")
+    ax.set_title(f"{doc['specimen']}: follow-up pokes for {fu['cause']}\n(grey: the fitting pokes, cyan: "
+                 f"suggested, green: the unconfirmed ball)", fontsize=8)
+    path = os.path.join(plots_dir, "diagnose_followup.png")
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
 
 
 def markdown(doc, plot_paths):
@@ -983,6 +1058,19 @@ def markdown(doc, plot_paths):
                      f"{h['gain']:.1%} | {h['z']:.1f} ({h['z_paired']:.1f}, {h['z_noise']:.1f}) | "
                      f"{c.get('significant', False)} |" if h else
                      f"| {r['round']} | {c['cause']} | {c['statistic']:.1f} | {c['p_value']:.2g} | - | - | not fitted |")
+    fu = doc.get("followup")
+    if fu:
+        L += ["", f"## Follow-up pokes: {fu['cause']} not confirmed", "",
+              f"The fit on all pokes favours it (BIC {fu['bic_before']:.1f} -> {fu['bic_after']:.1f}; "
+              f"{fu['extension']}), the held-out test did not confirm it (gain {fu['heldout_gain']:.1%}, "
+              f"z {fu['heldout_z']:.1f}, min_gain {fu['min_gain']:g}). These pokes separate it from the current "
+              "model the most (whitened squared separation over their depths, the depth noise marginalized); "
+              "capture them as fitting pokes and rerun:", "", "```yaml"]
+        for p in fu["pokes"]:
+            L.append(f"{p['name']}: {{probe_diameter_m: {p['probe_diameter_m']:g}, site_m: "
+                     f"[{p['site_m'][0]:.3f}, {p['site_m'][1]:.3f}], depths_m: [{', '.join(f'{d:g}' for d in p['depths_m'])}], "
+                     f"role: fit}}   # separation {p['separation']:.0f}")
+        L += ["```"]
     L += ["", *[f"![{os.path.basename(p)}](plots/{os.path.basename(p)})" for p in plot_paths], ""]
     return "\n".join(L)
 
