@@ -117,5 +117,6 @@ specimens:
     # the solid diagnosis (docs/diagnose.md, "Solid specimens"): ~60 s CPU on these six pokes; the
     # truth has both stiffening and an inclusion, it names strain_stiffening (gain 25%) and misses
     # the inclusion (2%); a 3 x 3 grid of nine fitting pokes on this world misses it too (7.2%,
-    # z 4.3, after the stiffening: its signal is in the probe force, docs/diagnose.md)
+    # z 4.3, after the stiffening: its signal is in the probe force, docs/diagnose.md); diagnosis.md
+    # suggests follow-up pokes for the unconfirmed ball (bench/bench_followup.py captures them)
     diagnose: {}
