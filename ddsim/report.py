@@ -30,7 +30,7 @@ def diagnosis_section(path):
            f"{len(doc['robust'].get('force_repairs', []))} frames excluded as glitches.</p>"]
     if not doc["findings"]:
         out.append("<p><b>Result: none</b> (no candidate cause gives a significant held-out gain).</p>")
-        return out
+        return out + followup_section(doc.get("followup"))
     out.append("<table><tr><th>#</th><th>cause</th><th>score statistic (dof), p</th><th>held-out before (mm)</th>"
                "<th>after (mm)</th><th>gain (90% CI)</th><th>where / offset</th><th>extended model</th></tr>")
     for i, f in enumerate(doc["findings"], 1):
@@ -45,6 +45,22 @@ def diagnosis_section(path):
                    f"{ev['p_value']:.2g}</td><td>{f['heldout_error_before']['mm']:.3f}</td>"
                    f"<td>{f['heldout_error_after']['mm']:.3f}</td><td>{f['gain']:.0%} ({ci[0]:.0%}..{ci[1]:.0%})</td>"
                    f"<td>{where}</td><td>{html.escape(f['extended_model']['adds'])}</td></tr>")
+    out.append("</table>")
+    return out + followup_section(doc.get("followup"))
+
+
+def followup_section(fu):
+    """A solid diagnosis's follow-up pokes for a cause it could not confirm held out."""
+    if not fu:
+        return []
+    out = [f"<p><b>Not confirmed: {html.escape(fu['cause'])}</b> (BIC {fu['bic_before']:.1f} -> {fu['bic_after']:.1f} "
+           f"on all pokes, held-out gain {fu['heldout_gain']:.0%} against min_gain {fu['min_gain']:g}). "
+           "Poke next (the sites that separate it from the current model the most; docs/diagnose.md, Follow-up pokes):</p>",
+           "<table><tr><th>poke</th><th>site (mm)</th><th>disc (mm)</th><th>depths (mm)</th><th>separation</th></tr>"]
+    for q in fu["pokes"]:
+        out.append(f"<tr><td>{html.escape(q['name'])}</td><td>({q['site_m'][0] * 1e3:.0f}, {q['site_m'][1] * 1e3:.0f})</td>"
+                   f"<td>{q['probe_diameter_m'] * 1e3:.0f}</td><td>{', '.join(f'{d * 1e3:g}' for d in q['depths_m'])}</td>"
+                   f"<td>{q['separation']:.0f}</td></tr>")
     out.append("</table>")
     return out
 

@@ -1022,6 +1022,13 @@ def followup_plot(plots_dir, doc, data):
     return path
 
 
+def _ball_text(p):
+    if "center_m" not in p:
+        return str(p)
+    return (f"a ball x {p['stiffness_factor']:.2f} at {[round(c * 1e3) for c in p['center_m']]} mm, r {p['radius_m'] * 1e3:.0f} mm, "
+            f"outside E {p['E_Pa'] / 1e3:.1f} kPa")
+
+
 def markdown(doc, plot_paths):
     """diagnosis.md of a solid specimen."""
     import os
@@ -1061,11 +1068,11 @@ def markdown(doc, plot_paths):
     fu = doc.get("followup")
     if fu:
         L += ["", f"## Follow-up pokes: {fu['cause']} not confirmed", "",
-              f"The fit on all pokes favours it (BIC {fu['bic_before']:.1f} -> {fu['bic_after']:.1f}; "
-              f"{fu['extension']}), the held-out test did not confirm it (gain {fu['heldout_gain']:.1%}, "
-              f"z {fu['heldout_z']:.1f}, min_gain {fu['min_gain']:g}). These pokes separate it from the current "
-              "model the most (whitened squared separation over their depths, the depth noise marginalized); "
-              "capture them as fitting pokes and rerun:", "", "```yaml"]
+              f"The fit on all pokes favours it (BIC {fu['bic_before']:.1f} -> {fu['bic_after']:.1f}; {_ball_text(fu['extension'])}), "
+              f"the held-out test did not confirm it (gain {fu['heldout_gain']:.1%}, z {fu['heldout_z']:.1f}, "
+              f"min_gain {fu['min_gain']:g}). These pokes separate its ball from the current model the most "
+              "(whitened squared separation over their depths, the depth noise marginalized; chosen in this order "
+              "by the deepest depth's); capture them as fitting pokes and rerun:", "", "```yaml"]
         for p in fu["pokes"]:
             L.append(f"{p['name']}: {{probe_diameter_m: {p['probe_diameter_m']:g}, site_m: "
                      f"[{p['site_m'][0]:.3f}, {p['site_m'][1]:.3f}], depths_m: [{', '.join(f'{d:g}' for d in p['depths_m'])}], "
