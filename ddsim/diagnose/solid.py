@@ -16,7 +16,8 @@
    Bonferroni-corrected); the significant ones are fitted and compared by held-out error, leave
    one poke out (the ball's place is chosen again in each fold from the training pokes), and by
    BIC; a cause is kept when its gain is significant against the noise (ddsim.diagnose.compare).
-   Greedy, at most max_findings; `none` when nothing is kept.
+   Greedy, at most max_findings (where a round keeps two causes, both orders are followed and the
+   better-predicting path is kept: search); `none` when nothing is kept.
 """
 from __future__ import annotations
 
@@ -46,6 +47,7 @@ BASELINES = ("linear", "neo_hookean")
 MIN_GAIN = 0.15
 LOCALIZED = {"heterogeneity"}       # causes whose held-out gain is weighed by noise_z
 Z_NAMES = {"paired": "paired over frames", "noise": "against the noise"}
+MAX_BRANCHES = 2                    # causes kept in one round whose orders are each followed (search)
 FEW_POKES = 9                       # fewer fitting pokes than a 3 x 3 grid: leave-one-poke-out is weak
 DEFAULTS = {"alpha": 1e-3, "min_gain": None, "z": 2.5, "max_findings": 2, "bootstrap": 400, "seed": 0,
             "solid": {"baseline": "linear", "scan_radius_m": [0.015, 0.025], "scan_spacing_m": 0.01, "max_iter": 12,
@@ -786,6 +788,55 @@ def test_candidate(data, spec, cost_cur, cur_cv, row, opts, cols_ev, balls, rng,
     return (cmp["gain"] if ok else -np.inf, cause, fitted, cost, cv, row)
 
 
+def _heldout_sse(cv):
+    return float(sum(f[2] for f in cv["frames"]))
+
+
+def search(ctx, state):
+    """The rounds from `state` on: screen, fit and compare the candidates, keep the best gain, repeat
+    (at most max_findings). Where a round keeps more than one cause, each of the first MAX_BRANCHES
+    is followed to the end and the path whose final model predicts the held-out pokes best (the
+    lowest held-out whitened SSE) is returned; its `alternatives` list the others. Greedy on the
+    gain alone, two causes that explain the same pokes (make run's pillow: the stiffening and
+    the inclusion) are decided by which is taken first (docs/diagnose.md)."""
+    data, opts, balls, rng, n_obs = ctx
+    while len(state["findings"]) < int(opts["max_findings"]):
+        spec, cost, cur_cv, done = state["spec"], state["cost"], state["cv"], state["done"]
+        rows, cols_ev = screen(data, spec, opts, done, balls)
+        log("screen: " + ", ".join(f"{r['cause']} {r['statistic']:.1f} (p={r['p_value']:.2g})" for r in rows))
+        rounds = state["rounds"] + [{"round": len(state["rounds"]) + 1, "candidates": rows, "alpha": float(opts["alpha"])}]
+        results = [test_candidate(data, spec, cost, cur_cv, r, opts, cols_ev, balls, rng, n_obs)
+                   for r in rows if r["p_value"] < float(opts["alpha"])]
+        unconfirmed = dict(state["unconfirmed"])
+        for x in results:        # the last rejected fit of a localized cause, with the model it extended
+            if x[1] in LOCALIZED and not np.isfinite(x[0]):
+                unconfirmed[x[1]] = (spec, x[2], x[5])
+        state = {**state, "rounds": rounds, "unconfirmed": unconfirmed}
+        good = sorted((x for x in results if np.isfinite(x[0])), key=lambda x: -x[0])
+        if not good:
+            break
+
+        def take(x):
+            _, cause, fitted, cost_f, cv, row = x
+            return {**state, "spec": fitted, "cost": cost_f, "cv": cv, "done": done | {cause},
+                    "findings": state["findings"] + [{"cause": cause, "spec": fitted, "row": row, "before": cur_cv,
+                                                      "after": cv}]}
+        if len(good) == 1 or len(state["findings"]) + 1 >= int(opts["max_findings"]):
+            state = take(good[0])
+            continue
+        paths = []
+        for x in good[:MAX_BRANCHES]:
+            log(f"branch: {x[1]} first (of {', '.join(g[1] for g in good)}, kept in round {len(rounds)})")
+            paths.append(search(ctx, take(x)))
+        best = min(paths, key=lambda p: _heldout_sse(p["cv"]))
+        alts = [{"path": [f["cause"] for f in p["findings"]], "heldout_whitened_sse": _heldout_sse(p["cv"])}
+                for p in paths]
+        log("paths: " + ", ".join(f"{'+'.join(a['path'])} {a['heldout_whitened_sse']:.0f}" for a in alts)
+            + f": {'+'.join(f['cause'] for f in best['findings'])}")
+        return {**best, "alternatives": best.get("alternatives", []) + alts}
+    return state
+
+
 def followup_pokes(data, fitb, exps, unconfirmed, done, opts):
     """Where to poke next to decide a localized cause that was fitted and rejected: the in-sample
     BIC favoured it by at least followup_min_bic_drop, the held-out test did not confirm it
@@ -855,23 +906,11 @@ def diagnose(bundles, cfg=None, tet_path=None):
     rng = np.random.default_rng(int(opts["seed"]))
     cur_cv = heldout(data, spec, opts)
     first_cv = cur_cv
-    findings, rounds, done, unconfirmed = [], [], set(), {}
-    while len(findings) < int(opts["max_findings"]):
-        rows, cols_ev = screen(data, spec, opts, done, balls)
-        log("screen: " + ", ".join(f"{r['cause']} {r['statistic']:.1f} (p={r['p_value']:.2g})" for r in rows))
-        rounds.append({"round": len(rounds) + 1, "candidates": rows, "alpha": float(opts["alpha"])})
-        results = [test_candidate(data, spec, cost, cur_cv, r, opts, cols_ev, balls, rng, n_obs)
-                   for r in rows if r["p_value"] < float(opts["alpha"])]
-        for x in results:        # the last rejected fit of a localized cause, with the model it extended
-            if x[1] in LOCALIZED and not np.isfinite(x[0]):
-                unconfirmed[x[1]] = (spec, x[2], x[5])
-        good = sorted((x for x in results if np.isfinite(x[0])), key=lambda x: -x[0])
-        if not good:
-            break
-        _, cause, fitted, cost_f, cv, row = good[0]
-        findings.append({"cause": cause, "spec": fitted, "row": row, "before": cur_cv, "after": cv})
-        done.add(cause)
-        spec, cost, cur_cv = fitted, cost_f, cv
+    ctx = (data, opts, balls, rng, n_obs)
+    path = search(ctx, {"spec": spec, "cost": cost, "cv": cur_cv, "findings": [], "rounds": [], "done": set(),
+                        "unconfirmed": {}})
+    spec, cur_cv, findings, rounds = path["spec"], path["cv"], path["findings"], path["rounds"]
+    done, unconfirmed = path["done"], path["unconfirmed"]
     final_ev = evaluate(data, spec, jacobian=False)
     follow = followup_pokes(data, fitb, exps, unconfirmed, done, opts)
     doc = {
@@ -888,6 +927,7 @@ def diagnose(bundles, cfg=None, tet_path=None):
         "rounds": rounds,
         "final_model": {"extends": [f["cause"] for f in findings], "parameters": spec.to_json()},
         "followup": follow,
+        "paths": path.get("alternatives", []),
         "heldout_error_mm": {"baseline": _rms_all(first_cv["dist"]) * 1e3, "final": _rms_all(cur_cv["dist"]) * 1e3},
         "heldout_error_N": {"baseline": _rms_all(first_cv["force"]), "final": _rms_all(cur_cv["force"])},
         "seconds": time.process_time() - t_start, "seconds_are": "CPU (time.process_time)",
