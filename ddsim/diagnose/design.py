@@ -15,7 +15,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from ddsim.tissue import bc, linear as lin, nonlinear as nl
+from ddsim.tissue import bc, linear as lin
 from ddsim.tissue.scene import Frame
 
 SEPARATE = 0.7         # a new site at least this many grid spacings from every other poke's site
@@ -73,34 +73,26 @@ def _linear(spec):
 def separation(body, e, fr, cur, ext, depth_sigma):
     """Whitened squared separation |L (r_ext - r_cur)|^2 of one frame between two specs (eq. of the
     module docstring), with the frame's depth noise (sd depth_sigma) marginalized as in the fit."""
-    from ddsim.diagnose.solid import solve_frame
+    from ddsim.diagnose.solid import depth_direction, frame_reduction, solve_frame
     E, nu = lin.params(cur.theta[:2], 1)
     act = lin.forward(body, e, fr, E[0], nu[0]).active
-
-    def solved(f, spec):
-        red = bc.reduction(body.mesh.n_vertices, nl._rows(body.X, e, f, act, 1.0))
-        red.RfT = red.Rf.T.tocsr()
-        return solve_frame(body, e, f, spec, act, red=red)
-
-    s0 = solved(fr, cur)
+    red = frame_reduction(body, e, fr, act)
+    s0 = solve_frame(body, e, fr, cur, act, red=red)
     fr = replace(fr, force=np.asarray(s0.force, float))         # the force's noise sd at the prediction
     r0 = lin.residual(e, fr, s0)
-    d = lin.residual(e, fr, solved(fr, ext)) - r0
-    if depth_sigma > 0:
-        moved = replace(fr, discs=[replace(dd, tip=dd.tip + depth_sigma * dd.axis) for dd in fr.discs])
-        c = lin.residual(e, fr, solved(moved, cur)) - r0
-        cc = float(c @ c)
-        if cc > 0:
-            n = c / np.sqrt(cc)
-            d = d - (1.0 - 1.0 / np.sqrt(1.0 + cc)) * n * (n @ d)
+    d = lin.residual(e, fr, solve_frame(body, e, fr, ext, act, red=red)) - r0
+    w = depth_direction(body, e, fr, cur, act, depth_sigma, r0) if depth_sigma > 0 else None
+    if w is not None:
+        n, beta = w
+        d = d - beta * n * (n @ d)
     return float(d @ d)
 
 
 def followup(body, exps, experiments, cur, ext, opts, depth_sigma):
     """Up to opts["followup_pokes"] new pokes, greedily the best-separating site and program on a
-    grid followup_spacing_m apart, none within SEPARATE spacings of an existing or chosen site: dict with `pokes` (experiment
-    blocks for the rig, each with its predicted `separation` over its depths) and `map` (the best
-    separation per scanned site at its program's deepest depth)."""
+    grid followup_spacing_m apart, none within SEPARATE spacings of an existing or chosen site:
+    dict with `pokes` (experiment blocks for the rig, each with its predicted `separation` over
+    its depths) and `map` (the best separation per scanned site at its program's deepest depth)."""
     t0 = time.process_time()
     cur, ext = _linear(cur), _linear(ext)
     template = exps[0]

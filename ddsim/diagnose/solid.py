@@ -313,6 +313,13 @@ def solve_frame_nh(body, e, fr, spec: Spec, active, u0, red, tol=1e-9, max_iter=
     n = mesh.n_elements
     return FrameSol(u.reshape(-1, 3), force, red, lu, st["H"], st["fe"], vN, np.zeros(n), np.ones(n), st["fa"], it)
 
+def frame_reduction(body, e, fr, active):
+    """The reduction of one frame's support and disc rows, with R_f^T kept for the solves."""
+    red = bc.reduction(body.mesh.n_vertices, nl._rows(body.X, e, fr, active, 1.0))
+    red.RfT = red.Rf.T.tocsr()
+    return red
+
+
 def solve_frame(body, e, fr, spec: Spec, active, u0=None, red=None, tol=1e-10, max_iter=30):
     """Equilibrium of one frame under the spec's material with the frame's contact set held:
     linear (one solve) or the secant stiffening law by Newton from u0 (else the linear state)."""
@@ -320,8 +327,7 @@ def solve_frame(body, e, fr, spec: Spec, active, u0=None, red=None, tol=1e-10, m
     E0, nu = element_moduli(spec, mesh.n_elements)
     a = spec.get("strain_stiffening")
     if red is None:
-        red = bc.reduction(mesh.n_vertices, nl._rows(body.X, e, fr, active, 1.0))
-        red.RfT = red.Rf.T.tocsr()
+        red = frame_reduction(body, e, fr, active)
     if spec.model == "neo_hookean":
         return solve_frame_nh(body, e, fr, spec, active, u0, red, max_iter=max_iter)
     RfT = red.RfT
@@ -455,9 +461,7 @@ def find_active(data, spec):
     for e, fr in data.frames():
         key = (e.name, fr.index)
         data.active[key] = act = lin.forward(data.body, e, fr, E[0], nu[0]).active
-        red = bc.reduction(data.body.mesh.n_vertices, nl._rows(data.body.X, e, fr, act, 1.0))
-        red.RfT = red.Rf.T.tocsr()
-        data.reds[key] = red
+        data.reds[key] = frame_reduction(data.body, e, fr, act)
 
 
 def depth_whitening(data, spec, factor):
@@ -473,15 +477,17 @@ def depth_whitening(data, spec, factor):
         return
     for e, fr in data.frames():
         key = (e.name, fr.index)
-        act, red = data.active[key], data.reds[key]
-        r0 = lin.residual(e, fr, solve_frame(data.body, e, fr, spec, act, red=red))
-        sd = factor * e.sigma_x
-        moved = replace(fr, discs=[replace(d, tip=d.tip + sd * d.axis) for d in fr.discs])
-        red1 = bc.reduction(data.body.mesh.n_vertices, nl._rows(data.body.X, e, moved, act, 1.0))
-        red1.RfT = red1.Rf.T.tocsr()
-        c = lin.residual(e, moved, solve_frame(data.body, e, moved, spec, act, red=red1)) - r0
-        cc = float(c @ c)
-        data.whiten[key] = (c / np.sqrt(cc), 1.0 - 1.0 / np.sqrt(1.0 + cc)) if cc > 0 else None
+        r0 = lin.residual(e, fr, solve_frame(data.body, e, fr, spec, data.active[key], red=data.reds[key]))
+        data.whiten[key] = depth_direction(data.body, e, fr, spec, data.active[key], factor * e.sigma_x, r0)
+
+
+def depth_direction(body, e, fr, spec, act, sd, r0):
+    """(n, beta) of L = I - beta n n^T for one frame (depth_whitening) from its residual r0 at spec:
+    c the residual's change when the disc goes sd deeper; None when nothing changes."""
+    moved = replace(fr, discs=[replace(d, tip=d.tip + sd * d.axis) for d in fr.discs])
+    c = lin.residual(e, moved, solve_frame(body, e, moved, spec, act, red=frame_reduction(body, e, moved, act))) - r0
+    cc = float(c @ c)
+    return (c / np.sqrt(cc), 1.0 - 1.0 / np.sqrt(1.0 + cc)) if cc > 0 else None
 
 
 def _whiten(data, key, r, J=None):
