@@ -30,8 +30,7 @@ def capture_all(world, name, pokes, out):
     for pname, exp in pokes.items():
         path = out / "measured" / pname
         if not (path / "bundle.json").exists():
-            capture({"name": name, "kind": "solid", "world": world,
-                     "experiment": {"name": pname, "type": "probe", **{k: v for k, v in exp.items() if k != "separation"}}},
+            capture({"name": name, "kind": "solid", "world": world, "experiment": {"name": pname, "type": "probe", **exp}},
                     str(path), plot=False)
         paths.append(str(path))
     return paths
@@ -63,6 +62,7 @@ def main():
                    "bench/bench_diagnose_solid.py world; with --test-pokes its pokes are the test's 3 x 3 grid")
     p.add_argument("--test-pokes", action="store_true", help="tests/test_diagnose_solid.py's 3 x 3 grid of pokes")
     a = p.parse_args()
+    from ddsim.diagnose.design import experiments
     from ddsim.diagnose.solid import run
     from ddsim.io import read_bundle
     from ddsim.tetrahedralize import run as tet_run
@@ -99,7 +99,7 @@ def main():
         print("  suggested: " + ", ".join(f"{q['name']} {np.round(np.asarray(q['site_m']) * 1e3).tolist()} mm, "
                                           f"{q['probe_diameter_m'] * 1e3:.0f} mm disc (separation {q['separation']:.0f})"
                                           for q in fu["pokes"]), flush=True)
-        paths += capture_all(world, a.specimen, {q["name"]: q for q in fu["pokes"]}, out)
+        paths += capture_all(world, a.specimen, {e["name"]: e for e in experiments(doc)}, out)
 
 
 if __name__ == "__main__":

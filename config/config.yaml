@@ -114,9 +114,9 @@ specimens:
       noise: {position_m: 3.0e-4, force_rel: 0.02, force_offset_N: 0.01, reading_counts: 2.0, miss_rate: 0.03, tilt_rad: 0.02}
       effects: []
     tetrahedralize: {elements: 1805, epsilon_rel: 5.0e-3, tolerance_rel: 0.3}
-    # the solid diagnosis (docs/diagnose.md, "Solid specimens"): ~60 s CPU on these six pokes; the
-    # truth has both stiffening and an inclusion, it names strain_stiffening (gain 25%) and misses
-    # the inclusion (2%); a 3 x 3 grid of nine fitting pokes on this world misses it too (7.2%,
-    # z 4.3, after the stiffening: its signal is in the probe force, docs/diagnose.md); diagnosis.md
-    # suggests follow-up pokes for the unconfirmed ball (bench/bench_followup.py captures them)
-    diagnose: {}
+    # the solid diagnosis (docs/diagnose.md, "Solid specimens"). The truth has both stiffening and
+    # an inclusion; on the five fitting pokes it names strain_stiffening (gain 25%) and misses the
+    # inclusion (2%), whose ball it fits but cannot confirm held out, so it suggests three pokes
+    # where the ball would show. followup_rounds: the virtual rig captures them and the pillow is
+    # diagnosed again, twice (results/pillow/followup/; docs/diagnose.md, "Follow-up pokes").
+    diagnose: {solid: {followup_rounds: 2}}

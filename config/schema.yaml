@@ -169,6 +169,7 @@ $defs:
           followup_pokes: {description: "new pokes suggested for a localized cause the held-out test did not confirm (0 = none; docs/diagnose.md 'Follow-up pokes')", type: integer, minimum: 0}
           followup_spacing_m: {description: the follow-up scan's site spacing and the least distance to an existing site, type: number, exclusiveMinimum: 0}
           followup_min_bic_drop: {description: the in-sample BIC drop at which a rejected localized cause gets follow-up pokes, type: number}
+          followup_rounds: {description: "virtual solid specimens: rounds in which the DAG captures the suggested follow-up pokes on the virtual rig and diagnoses again (0 = none; docs/diagnose.md 'Follow-up pokes')", type: integer, minimum: 0}
           candidates: {type: array, items: {enum: [heterogeneity, strain_stiffening, force_sensor_offset]}}
   name:
     description: a specimen, experiment or model name (also a path component)

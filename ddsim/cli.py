@@ -22,6 +22,31 @@ def cmd_rig(a):
     capture(spec, a.out)
 
 
+def cmd_followup(a):
+    """Capture a diagnosis's follow-up pokes on the virtual rig: one bundle folder each under --out,
+    with followup.json naming them (none when the diagnosis suggested none)."""
+    from pathlib import Path
+    from ddsim.diagnose.design import experiments
+    from ddsim.io.atomic import atomic_dir, atomic_write_json
+    from ddsim.io.diagnosis import read_diagnosis
+    from rig.virtual import capture
+    spec = _json_arg(a.specimen_json, "--specimen-json")
+    if "world" not in spec:
+        raise SystemExit("ddsim followup: --specimen-json has no world: block (follow-ups are captured on the virtual rig)")
+    doc = read_diagnosis(a.diagnosis)
+    exps = experiments(doc)
+    print(f"ddsim followup: {a.diagnosis} suggests {len(exps)} pokes"
+          + (f" for an unconfirmed {doc['followup']['cause']}" if exps else ""), flush=True)
+    with atomic_dir(a.out) as tmp:       # a failed capture leaves no partial round behind
+        for i, e in enumerate(exps):
+            capture({**spec, "experiment": e}, Path(tmp) / e["name"])
+            print(f"ddsim followup: captured {e['name']} ({i + 1}/{len(exps)}) at "
+                  f"{[round(v * 1e3, 1) for v in e['site_m']]} mm, {e['probe_diameter_m'] * 1e3:.0f} mm disc", flush=True)
+        atomic_write_json(Path(tmp) / "followup.json",
+                          {"format": "ddsim.followup", "version": 1, "diagnosis": str(a.diagnosis),
+                           "cause": (doc.get("followup") or {}).get("cause"), "experiments": exps})
+
+
 def cmd_import(a):
     from ddsim.io import read_bundle, write_bundle
     write_bundle(a.out, read_bundle(a.src))   # validated on read, atomic on write
@@ -63,7 +88,13 @@ def cmd_validate(a):
 def cmd_diagnose(a):
     from ddsim.diagnose import run
     cfg = _json_arg(a.config, "--config") if a.config else {}
-    run(a.bundles, cfg, a.out, a.md, a.plots, tet_path=a.tets)
+    bundles = list(a.bundles)
+    for folder in a.followup_dir or []:          # rounds of follow-up pokes (ddsim followup)
+        from ddsim.io import find_bundles
+        if not os.path.isdir(folder):
+            raise SystemExit(f"ddsim diagnose: --followup-dir {folder}: not a folder")
+        bundles += [str(b) for b in find_bundles(folder)]
+    run(bundles, cfg, a.out, a.md, a.plots, tet_path=a.tets)
 
 
 def cmd_tetrahedralize(a):
@@ -120,8 +151,17 @@ def parser():
     s.add_argument("--md", required=True, help="diagnosis markdown")
     s.add_argument("--plots", required=True, help="folder for the plots")
     s.add_argument("--tets", help="a solid specimen's tet mesh (results/{specimen}/tet.vtu); default: the bundles' own")
+    s.add_argument("--followup-dir", action="append", help="a folder of follow-up poke bundles (ddsim followup); "
+                   "repeat it for each round")
     s.add_argument("bundles", nargs="+", help="bundle folders (the fitting experiments are used)")
     s.set_defaults(func=cmd_diagnose)
+
+    s = sub.add_parser("followup", help="virtual rig: capture the follow-up pokes a solid diagnosis suggests "
+                                        "(a folder of bundles, docs/diagnose.md 'Follow-up pokes')")
+    s.add_argument("--diagnosis", required=True, help="the diagnosis json whose followup block gives the pokes")
+    s.add_argument("--specimen-json", required=True, help="the specimen's name, kind and world block (JSON)")
+    s.add_argument("--out", required=True, help="folder to write: one bundle folder per poke and followup.json")
+    s.set_defaults(func=cmd_followup)
 
     s = sub.add_parser("tetrahedralize", help="tet mesh (fTetWild) of a solid specimen's rest surface, "
                        "with a quality report and a plot")

@@ -85,6 +85,8 @@ def load_config(path_or_dict: str | os.PathLike | dict, base_dir: str | os.PathL
         world = spec.get("world")
         if world and isinstance(world["truth"], str) and world["truth"].endswith(".json"):
             world["truth"] = str(base / world["truth"])
+    for name in cfg["specimens"]:
+        followup_rounds(cfg, name)       # checked here: it shapes the DAG
     return cfg
 
 
@@ -186,6 +188,31 @@ def diagnose_config(cfg: dict, specimen: str) -> str:
     if base:
         out["baseline"] = base
     return json.dumps(out, sort_keys=True)
+
+
+def followup_rounds(cfg: dict, specimen: str) -> int:
+    """Rounds of follow-up pokes the virtual rig captures for a diagnosed solid specimen
+    (diagnose.solid.followup_rounds, the specimen's block over the top-level one; docs/diagnose.md)."""
+    spec = cfg["specimens"][specimen]
+    if "diagnose" not in spec:
+        return 0
+    own = (spec["diagnose"].get("solid") or {}).get("followup_rounds")
+    top = ((cfg.get("diagnose") or {}).get("solid") or {}).get("followup_rounds", 0)
+    if own is None and spec.get("kind") != "solid":
+        return 0                         # cloth ignores the solid: sub-block
+    n = int(top if own is None else own)
+    if n and (spec.get("kind") != "solid" or "world" not in spec):
+        where = f"specimens.{specimen}.diagnose" if own is not None else "diagnose"
+        raise ConfigError(f"config: {where}.solid.followup_rounds: {n} rounds need a virtual solid specimen "
+                          f"(kind: solid with a world: block), and {specimen} is not one; capture the "
+                          f"follow-up pokes that diagnosis.md lists and add them to tissue_experiments")
+    return n
+
+
+def world_spec(cfg: dict, specimen: str) -> str:
+    """The JSON given to `ddsim followup --specimen-json`: {name, kind, world} (sorted keys)."""
+    spec = cfg["specimens"][specimen]
+    return json.dumps({"name": specimen, "kind": spec["kind"], "world": spec["world"]}, sort_keys=True)
 
 
 def one_of(names) -> str:

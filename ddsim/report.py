@@ -30,7 +30,7 @@ def diagnosis_section(path):
            f"{len(doc['robust'].get('force_repairs', []))} frames excluded as glitches.</p>"]
     if not doc["findings"]:
         out.append("<p><b>Result: none</b> (no candidate cause gives a significant held-out gain).</p>")
-        return out + followup_section(doc.get("followup"))
+        return out + followup_section(doc.get("followup")) + followup_rounds_section(path)
     out.append("<table><tr><th>#</th><th>cause</th><th>score statistic (dof), p</th><th>held-out before (mm)</th>"
                "<th>after (mm)</th><th>gain (90% CI)</th><th>where / offset</th><th>extended model</th></tr>")
     for i, f in enumerate(doc["findings"], 1):
@@ -46,7 +46,45 @@ def diagnosis_section(path):
                    f"<td>{f['heldout_error_after']['mm']:.3f}</td><td>{f['gain']:.0%} ({ci[0]:.0%}..{ci[1]:.0%})</td>"
                    f"<td>{where}</td><td>{html.escape(f['extended_model']['adds'])}</td></tr>")
     out.append("</table>")
-    return out + followup_section(doc.get("followup"))
+    return out + followup_section(doc.get("followup")) + followup_rounds_section(path)
+
+
+def _heterogeneity(doc):
+    """The localized cause's first held-out test in a solid diagnosis: (gain, z, BIC drop) or None."""
+    for r in doc["rounds"]:
+        for c in r["candidates"]:
+            if c["cause"] == "heterogeneity" and c.get("heldout"):
+                return c["heldout"]["gain"], c["heldout"]["z"], c["bic_before"] - c["bic_after"]
+    return None
+
+
+def followup_rounds_section(path):
+    """The diagnoses before each round of follow-up pokes the DAG captured (followup/diagnosis_*.json)
+    and the final one: what the added pokes changed."""
+    from ddsim.io.diagnosis import read_diagnosis
+    path = Path(path)
+    rounds = sorted(path.parent.glob("followup/diagnosis_*.json"), key=lambda p: int(p.stem.split("_")[1]))
+    if not rounds:
+        return []
+    out = ["<h4>Follow-up rounds</h4><p>Each round the virtual rig captured the pokes the previous diagnosis "
+           "suggested, and the specimen was diagnosed again (docs/diagnose.md, Follow-up pokes).</p>"
+           "<table><tr><th>diagnosis</th><th>fitting pokes</th><th>added</th><th>heterogeneity first tested: "
+           "held-out gain, z, BIC drop</th><th>result</th><th>held-out error baseline / final (mm; N)</th></tr>"]
+    seen = None
+    for label, p in [(f"before round {int(q.stem.split('_')[1]) + 1}", q) for q in rounds] + [("final", path)]:
+        doc = read_diagnosis(p)
+        new = [] if seen is None else [e for e in doc["experiments"] if e not in seen]
+        seen = list(doc["experiments"])
+        h = _heterogeneity(doc)
+        res = doc["result"] if isinstance(doc["result"], str) else ", ".join(doc["result"])
+        mm, n = doc["heldout_error_mm"], doc.get("heldout_error_N", {})
+        out.append(f"<tr><td>{label}</td><td>{len(doc['experiments'])}</td>"
+                   f"<td>{html.escape(', '.join(new))}</td>"
+                   f"<td>{'—' if h is None else f'{h[0]:.1%}, {h[1]:.1f}, {h[2]:.0f}'}</td><td><b>{html.escape(res)}</b></td>"
+                   f"<td>{mm['baseline']:.3f} / {mm['final']:.3f}"
+                   + (f"; {n['baseline']:.2f} / {n['final']:.2f}" if n else "") + "</td></tr>")
+    out.append("</table>")
+    return out
 
 
 def followup_section(fu):

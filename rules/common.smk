@@ -43,3 +43,12 @@ def tet_mesh(specimen):
 def tets_arg(specimen):
     """The `--tets` option of `ddsim fit` / `ddsim validate` for a solid specimen."""
     return f"--tets results/{specimen}/tet.vtu" if is_solid(specimen) else ""
+
+
+def followup_dirs(specimen, rounds):
+    """The folders of follow-up pokes captured in rounds 1..rounds (rule followup)."""
+    return [f"results/{specimen}/followup/round_{k}" for k in range(1, rounds + 1)]
+
+
+def followup_args(dirs):
+    return " ".join(f"--followup-dir {d}" for d in dirs)

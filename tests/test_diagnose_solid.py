@@ -48,7 +48,9 @@ def specimens():
         # the tests check the first finding: the diagnosis stops there (as the cloth's one-cause specimens)
         out[f"hide-{cause}"] = ({"kind": "solid", "world": world(600 + i, [eff]), "tetrahedralize": TET,
                                  "diagnose": {"max_findings": 1}}, [eff])
-    out["null-0"] = ({"kind": "solid", "world": world(700, []), "tetrahedralize": TET, "diagnose": {}}, [])
+    # one round of follow-up pokes: the DAG captures what the first diagnosis suggests, then rediagnoses
+    out["null-0"] = ({"kind": "solid", "world": world(700, []), "tetrahedralize": TET,
+                      "diagnose": {"solid": {"followup_rounds": 1}}}, [])
     return out
 
 
@@ -113,8 +115,50 @@ def test_outputs_a_person_reads(run):
         if fu:      # an unconfirmed localized cause: its follow-up pokes, in the report and its plot
             assert fu["cause"] == "heterogeneity" and "heterogeneity" not in docs[s]["result"]
             assert fu["bic_before"] - fu["bic_after"] >= 10.0 and len(fu["pokes"]) == 3
-            assert f"## Follow-up pokes: {fu['cause']} not confirmed" in md and "followup_01: {probe_diameter_m:" in md
+            first = fu["pokes"][0]["name"]
+            assert f"## Follow-up pokes: {fu['cause']} not confirmed" in md and f"{first}: {{probe_diameter_m:" in md
             assert os.path.getsize(tmp / "results" / s / "plots" / "diagnose_followup.png") > 1000
+
+
+def test_followup_round_captures_the_suggested_pokes_and_diagnoses_again(run):
+    """followup_rounds 1 on the null: diagnosis_0 suggests pokes, the virtual rig captures them
+    (ddsim followup), and diagnosis.json is the diagnosis of the nine pokes and those."""
+    from ddsim.diagnose.design import experiments
+    from ddsim.io import find_bundles, read_bundle
+    tmp, _, docs = run
+    here = tmp / "results" / "null-0" / "followup"
+    d0 = json.loads((here / "diagnosis_0.json").read_text())
+    assert d0["experiments"] == sorted(POKES) and d0["followup"], d0["result"]
+    asked = experiments(d0)
+    assert [e["name"] for e in asked] == ["followup_01", "followup_02", "followup_03"]
+    got = json.loads((here / "round_1" / "followup.json").read_text())
+    assert got["experiments"] == asked and got["cause"] == "heterogeneity"
+    for b, e in zip(find_bundles(here / "round_1"), asked):
+        bundle = read_bundle(b)
+        assert bundle.experiment["name"] == e["name"] and bundle.n_frames == 1 + len(e["depths_m"])
+        assert np.allclose(bundle.experiment["site_m"], e["site_m"])
+    final = docs["null-0"]
+    assert final["experiments"] == sorted(POKES) + [e["name"] for e in asked]
+    if final.get("followup"):           # numbered after the captured ones
+        assert final["followup"]["pokes"][0]["name"] == "followup_04"
+    # the null's rejected ball of round 0 gets no support from the pokes placed to test it
+    h0 = [c for c in d0["rounds"][0]["candidates"] if c["cause"] == "heterogeneity" and c.get("heldout")]
+    h1 = [c for c in final["rounds"][0]["candidates"] if c["cause"] == "heterogeneity" and c.get("heldout")]
+    print("null-0 heterogeneity gain: before", [round(c["heldout"]["gain"], 3) for c in h0],
+          "after the follow-ups", [round(c["heldout"]["gain"], 3) for c in h1])
+    assert all(not c["significant"] for c in h1)
+    from ddsim.report import followup_rounds_section       # the report's table of the rounds
+    table = "\n".join(followup_rounds_section(tmp / "results" / "null-0" / "diagnosis.json"))
+    assert "<td>before round 1</td><td>9</td><td></td>" in table
+    assert "<td>final</td><td>12</td><td>followup_01, followup_02, followup_03</td>" in table
+
+
+def test_followup_rounds_need_a_virtual_solid(tmp_path):
+    from ddsim.config import ConfigError, load_config
+    cfg = {"seed": 1, "tissue_experiments": POKES,
+           "specimens": {"s": {"kind": "solid", "measured": str(tmp_path), "diagnose": {"solid": {"followup_rounds": 2}}}}}
+    with pytest.raises(ConfigError, match="specimens.s.diagnose.solid.followup_rounds: 2 rounds need a virtual solid"):
+        load_config(cfg)
 
 
 def test_effects_leave_effect_free_worlds_alone():
@@ -291,3 +335,43 @@ def test_followup_pokes_go_where_the_ball_changes_the_measurements():
     assert np.allclose(fr1.discs[0].axis, [0, 0, -1]) and np.isclose(fr1.discs[0].tip[2], 0.026)
     assert design.separation(body, exp, fr1, ext, ext, 3e-4) == 0.0
     assert design.poke_frame(body, exp, first["site_m"], 0.002, 0.004) is None       # a disc on one vertex
+
+
+def test_search_follows_both_orders_of_two_kept_causes(monkeypatch):
+    """Two causes kept in one round: each order is followed to the end and the path whose final
+    model predicts the held-out pokes best wins, although greedy on the gain would take the other
+    (make run's pillow with six follow-ups: the stiffening gains more, the ball first ends lower)."""
+    from ddsim.diagnose import solid
+    # a path's held-out whitened SSE after each set of causes; gains as the pillow's
+    sse = {(): 100.0, ("a",): 60.0, ("b",): 65.0, ("a", "b"): 58.0, ("b", "a"): 50.0}
+    gain = {((), "a"): 0.30, ((), "b"): 0.24, (("a",), "b"): 0.05, (("b",), "a"): 0.16}
+
+    def cv(causes):
+        return {"frames": [(0, 0, sse[causes])]}
+
+    def screen(data, spec, opts, done, balls):
+        return [{"cause": c, "statistic": 10.0, "p_value": 1e-9} for c in ("a", "b") if c not in done], None
+
+    def test_candidate(data, spec, cost, cur_cv, r, opts, cols, balls, rng, n_obs):
+        causes = tuple(spec)
+        g = gain[(causes, r["cause"])]
+        kept = g >= 0.15
+        return (g if kept else -np.inf, r["cause"], causes + (r["cause"],), 0.0,
+                cv(causes + (r["cause"],)) if kept else None, dict(r))
+
+    monkeypatch.setattr(solid, "screen", screen)
+    monkeypatch.setattr(solid, "test_candidate", test_candidate)
+    state = {"spec": (), "cost": 0.0, "cv": cv(()), "findings": [], "rounds": [], "done": set(), "unconfirmed": {}}
+    out = solid.search((None, {"max_findings": 2, "alpha": 1e-3}, None, None, 0), state)
+    assert [f["cause"] for f in out["findings"]] == ["b", "a"]
+    assert out["alternatives"] == [{"path": ["a"], "heldout_whitened_sse": 60.0},
+                                   {"path": ["b", "a"], "heldout_whitened_sse": 50.0}]
+    assert [len(r["candidates"]) for r in out["rounds"]] == [2, 1]
+    # one cause kept per round: no branching, greedy
+    gain[((), "b")] = 0.1
+    out = solid.search((None, {"max_findings": 2, "alpha": 1e-3}, None, None, 0), state)
+    assert [f["cause"] for f in out["findings"]] == ["a"] and "alternatives" not in out
+    # max_findings 1: the best gain, no second round to compare paths with
+    gain[((), "b")] = 0.24
+    out = solid.search((None, {"max_findings": 1, "alpha": 1e-3}, None, None, 0), state)
+    assert [f["cause"] for f in out["findings"]] == ["a"] and "alternatives" not in out

@@ -87,10 +87,12 @@ def test_lint_is_clean():
 
 
 def test_dry_run_of_the_default_config():
-    from ddsim.config import experiments, load_config
+    from ddsim.config import experiments, followup_rounds, load_config
     cfg = load_config(yaml.safe_load((ROOT / "config" / "config.yaml").read_text()))
     specimens = cfg["specimens"]
     solid = [n for n, s in specimens.items() if s["kind"] == "solid"]
+    rounds = sum(followup_rounds(cfg, n) for n in specimens)      # a diagnosis and a capture each
+    assert rounds > 0                   # make run's pillow runs its follow-up rounds
     counts = job_counts(snakemake("-n", "--forceall", "--nolock", "--configfile", "config/config.yaml"))
     expected_solid = {"tetrahedralize": len(solid)} if solid else {}
     assert counts == {
@@ -99,6 +101,8 @@ def test_dry_run_of_the_default_config():
         **expected_solid,
         "validate": len(specimens),
         "diagnose": sum("diagnose" in s for s in specimens.values()),
+        "diagnose_round": rounds,
+        "followup": rounds,
         "report": 1,
         "all": 1,
         "total": counts["total"],

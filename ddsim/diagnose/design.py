@@ -134,3 +134,9 @@ def followup(body, exps, experiments, cur, ext, opts, depth_sigma):
     return {"pokes": chosen, "map": [{"site_m": list(k), "separation": v[0], "probe_diameter_m": v[1]}
                                      for k, v in best.items()],
             "spacing_m": h, "trials": len(trials), "seconds": time.process_time() - t0}
+
+
+def experiments(doc):
+    """The follow-up pokes of a diagnosis (its `followup` block) as tissue experiments for the rig."""
+    keys = ("name", "probe_diameter_m", "site_m", "depths_m", "role")
+    return [{"type": "probe", **{k: p[k] for k in keys}} for p in (doc.get("followup") or {}).get("pokes", [])]

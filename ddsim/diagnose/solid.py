@@ -52,7 +52,8 @@ FEW_POKES = 9                       # fewer fitting pokes than a 3 x 3 grid: lea
 DEFAULTS = {"alpha": 1e-3, "min_gain": None, "z": 2.5, "max_findings": 2, "bootstrap": 400, "seed": 0,
             "solid": {"baseline": "linear", "scan_radius_m": [0.015, 0.025], "scan_spacing_m": 0.01, "max_iter": 12,
                       "cv_iter": 3, "top_balls": 2, "depth_sigma_factor": 1.0, "candidates": list(CANDIDATES),
-                      "followup_pokes": 3, "followup_spacing_m": 0.015, "followup_min_bic_drop": 10.0}}
+                      "followup_pokes": 3, "followup_spacing_m": 0.015, "followup_min_bic_drop": 10.0,
+                      "followup_rounds": 0}}   # followup_rounds: read by the DAG (ddsim.config.followup_rounds)
 BOUNDS = {"log_E": (0.0, np.log(1e9)), "logit_2nu": lin.Q_NU_BOUNDS, "log_k": (np.log(0.2), np.log(30.0)),
           "a": (0.0, 1e4), "b_N": (-5.0, 5.0)}
 PARAM = {"heterogeneity": "log_k", "strain_stiffening": "a", "force_sensor_offset": "b_N"}
