@@ -118,5 +118,7 @@ specimens:
     # an inclusion; on the five fitting pokes it names strain_stiffening (gain 25%) and misses the
     # inclusion (2%), whose ball it fits but cannot confirm held out, so it suggests three pokes
     # where the ball would show. followup_rounds: the virtual rig captures them and the pillow is
-    # diagnosed again, twice (results/pillow/followup/; docs/diagnose.md, "Follow-up pokes").
+    # diagnosed again, twice (results/pillow/followup/; docs/diagnose.md, "Follow-up pokes"): on
+    # eleven pokes it names heterogeneity (the ball 10.5 mm from the inclusion) and
+    # strain_stiffening (~8 min of the run: 5 CPU-minutes for the last diagnosis).
     diagnose: {solid: {followup_rounds: 2}}
