@@ -88,9 +88,9 @@ def cmd_validate(a):
 def cmd_diagnose(a):
     from ddsim.diagnose import run
     cfg = _json_arg(a.config, "--config") if a.config else {}
+    from ddsim.io import find_bundles
     bundles = list(a.bundles)
     for folder in a.followup_dir or []:          # rounds of follow-up pokes (ddsim followup)
-        from ddsim.io import find_bundles
         if not os.path.isdir(folder):
             raise SystemExit(f"ddsim diagnose: --followup-dir {folder}: not a folder")
         bundles += [str(b) for b in find_bundles(folder)]

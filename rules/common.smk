@@ -1,4 +1,6 @@
 # Helpers shared by rules/*.smk: which result files a specimen has.
+import shlex
+
 from ddsim.config import models
 
 
@@ -51,4 +53,5 @@ def followup_dirs(specimen, rounds):
 
 
 def followup_args(dirs):
-    return " ".join(f"--followup-dir {d}" for d in dirs)
+    """`ddsim diagnose --followup-dir` once per round."""
+    return " ".join(f"--followup-dir {shlex.quote(str(d))}" for d in dirs)
